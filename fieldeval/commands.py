@@ -1,0 +1,103 @@
+"""Sub-commands ``run`` and ``tables`` (the others live next to their libraries)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from .errors import FieldevalError
+
+
+def _progress(log_name: str):
+    def report(stage_name: str, state: str) -> None:
+        print(f"  [{log_name}] {stage_name}: {state}", file=sys.stderr, flush=True)
+
+    return report
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from .run import run_log
+
+    logs = [Path(p) for p in args.logs]
+    stems = [p.name.removesuffix(".mcap").removesuffix(".bag") for p in logs]
+    if len(set(stems)) != len(stems):
+        raise FieldevalError("several logs share a name; their output folders would collide: " + ", ".join(stems))
+    failed = 0
+    for log, stem in zip(logs, stems):
+        out = Path(args.out) if len(logs) == 1 else Path(args.out) / stem
+        print(f"fieldeval run: {log} -> {out}/metrics.json", file=sys.stderr)
+        try:
+            m = run_log(log, out, pipeline=args.pipeline, cache_dir=args.cache,
+                        progress=None if args.quiet else _progress(stem))
+        except FieldevalError as exc:
+            if len(logs) == 1:
+                raise
+            print(f"fieldeval run: error: {exc}", file=sys.stderr)
+            failed += 1
+            continue
+        print(summary_line(stem, m))
+    return 2 if failed else 0
+
+
+def summary_line(name: str, m: dict) -> str:
+    """One line per log: the headline numbers."""
+    parts = [name]
+    dev = m.get("spray_deviation", {})
+    if "pooled_mm" in dev:
+        p = dev["pooled_mm"]
+        parts.append(f"d_u/d_l n={p['n']} AE={_f(p['AE'])} mm RMSE={_f(p['RMSE'])} mm")
+    cs = m.get("correct_spray", {})
+    if "rate" in cs:
+        parts.append(f"correct spray {cs['n_correct']}/{cs['n_targets']} = {_f(100 * cs['rate'])} %")
+    ch = m.get("chemical", {})
+    if "saving" in ch:
+        parts.append(f"saving {_f(100 * ch['saving'])} %")
+    det = m.get("detection", {})
+    if "f1" in det:
+        parts.append(f"detection F1 {_f(det['f1'], 3)}")
+    perf = m.get("performance", {})
+    if perf.get("frames_per_s"):
+        parts.append(f"{perf['frames_per_s']:.0f} frames/s")
+    return " | ".join(parts)
+
+
+def _f(x, digits: int = 1) -> str:
+    return "n/a" if x is None else f"{x:.{digits}f}"
+
+
+def cmd_tables(args: argparse.Namespace) -> int:
+    from .report.papers import PAPERS, build_paper_tables
+
+    papers = [args.paper] if args.paper else list(PAPERS)
+    for paper in papers:
+        out = Path(args.out) / paper if args.out else Path("reports") / paper
+        written = build_paper_tables(paper, out, logs=args.logs, runs_dir=args.runs,
+                                     progress=not args.quiet)
+        print(f"fieldeval tables: {paper}: wrote {len(written)} files to {out}")
+    return 0
+
+
+def add_subcommands(sub) -> None:
+    p = sub.add_parser("run", help="replay and evaluate one or more logs",
+                       description="Re-run detection, localization, registration, nozzle timing, valve "
+                                   "response and footprint over each log and evaluate it against its ground "
+                                   "truth. Writes OUT/metrics.json (OUT/<log name>/metrics.json for several logs).")
+    p.add_argument("logs", nargs="+", metavar="LOG", help="MCAP file, ROS 2 bag folder or ROS 1 .bag file")
+    p.add_argument("--pipeline", help="pipeline file (default: the one the log names in its metadata)")
+    p.add_argument("--out", default="out", help="output folder (default: %(default)s)")
+    p.add_argument("--cache", help="stage cache folder (default: OUT/.fieldeval-cache)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no per-stage progress")
+    p.set_defaults(func=cmd_run)
+
+    t = sub.add_parser("tables", help="regenerate the papers' tables and figures",
+                       description="Regenerate paper-style tables (Markdown, LaTeX, CSV, tables.json) and "
+                                   "figures. With no arguments: every paper, on the committed sample logs, "
+                                   "into reports/.")
+    t.add_argument("--paper", choices=["zhou2021", "nasir2023"], help="only this paper")
+    t.add_argument("--out", help="output folder (default: reports/)")
+    t.add_argument("--logs", nargs="+", metavar="LOG",
+                   help="logs to use instead of the sample logs (zhou2021: one per experiment, in order E1 E2 E3)")
+    t.add_argument("--runs", help="folder for the runs' outputs and caches (default: a cache under the output folder)")
+    t.add_argument("-q", "--quiet", action="store_true")
+    t.set_defaults(func=cmd_tables)

@@ -1,0 +1,186 @@
+"""Pipeline files: TOML, validated against schemas/pipeline.schema.json, merged over defaults.
+
+A pipeline file describes one experiment setup (topics, rig geometry, stage parameters).
+Errors name the file, the key and its line, e.g.
+``pipelines/x.toml:31: [schedule].margin_m: -1 is less than the minimum of 0``.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import re
+import tomllib
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+import jsonschema
+
+from .errors import FieldevalError
+from .logs.msgdefs import schemas_dir
+
+#: Values used where a pipeline file is silent. Sections follow the data flow.
+DEFAULTS: dict[str, dict[str, Any]] = {
+    "pipeline": {"paper": "none", "seed": 0},
+    "topics": {
+        "frames": "/camera/image/compressed",
+        "camera_info": "/camera/camera_info",
+        "wheels": "/wheel/joint_states",
+        "pressure": "/boom/pressure",
+        "pump": "/pump/command",
+        "valves": "/valves/command",
+        "gt_plants": "/ground_truth/plants",
+        "gt_boxes": "/ground_truth/boxes",
+        "gt_pose": "/ground_truth/boom_pose",
+        "gt_stains": "/ground_truth/stains",
+    },
+    "rig": {
+        "camera_tilt_deg": 0.0,
+        "camera_x_m": 0.0,
+        "camera_y_m": 0.0,
+        "pattern_length_m": 0.0,
+        "encoder_ticks_per_rev": 1024,
+        "wheel_joints": ["wheel_left_joint", "wheel_right_joint"],
+    },
+    "detect": {
+        "detector": "exg-otsu",
+        "decode_reduction": 1,
+        "merge_distance_px": 30.0,
+        "min_area_px": 40,
+        "min_exg": 20.0,
+        "ignore_border_px": 2,
+    },
+    "localize": {"camera_model": "pinhole"},
+    "register": {"match_distance_m": 0.08, "min_observations": 2},
+    "schedule": {
+        "model": "delay_action",
+        "margin_m": 0.01,
+        "trigger_line_px": 0.0,
+        "processing_time_s": 0.03,
+        "command_latency_s": 0.005,
+        "valve_open_s": 0.045,
+        "valve_close_s": 0.03,
+        "droplet_speed_m_s": 8.0,
+        "speed_window_s": 0.2,
+        "min_open_s": 0.0,
+    },
+    "actuate": {
+        "valve_open_s": 0.045,
+        "valve_close_s": 0.03,
+        "command_latency_s": 0.005,
+        "nozzle_flow_lpm": 0.8,
+        "nominal_pressure_pa": 300000.0,
+        "flow_grid_hz": 50.0,
+    },
+    "evaluate": {"detection_iou": 0.5, "bootstrap_samples": 2000, "command_tolerance_s": 0.05},
+}
+
+
+def pipelines_dir() -> Path:
+    """The repository's pipelines/ folder (next to the package)."""
+    return Path(__file__).resolve().parent.parent / "pipelines"
+
+
+@lru_cache(maxsize=1)
+def _schema() -> dict:
+    return json.loads((schemas_dir() / "pipeline.schema.json").read_text())
+
+
+def _deep_merge(base: dict, over: dict) -> dict:
+    out = copy.deepcopy(base)
+    for key, value in over.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _deep_merge(out[key], value)
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+def _line_of(text: str, path: list) -> int | None:
+    """Best-effort line number of a key path like ['schedule', 'margin_m'] in TOML text."""
+    lines = text.splitlines()
+    start, section = 0, None
+    if path and isinstance(path[0], str):
+        header = re.compile(r"^\s*\[\s*" + re.escape(path[0]) + r"\s*\]\s*(#.*)?$")
+        for i, line in enumerate(lines):
+            if header.match(line):
+                start, section = i, i + 1
+                break
+    if len(path) >= 2 and isinstance(path[1], str):
+        key = re.compile(r"^\s*" + re.escape(path[1]) + r"\s*=")
+        for i in range(start, len(lines)):
+            if i > start and lines[i].lstrip().startswith("[") and section is not None:
+                break
+            if key.match(lines[i]):
+                return i + 1
+    return section
+
+
+def _where(path: list) -> str:
+    if not path:
+        return "(top level)"
+    head = f"[{path[0]}]"
+    rest = "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in path[1:])
+    return head + rest
+
+
+def validate_pipeline(cfg: dict, source: str = "<pipeline>", text: str = "") -> None:
+    """Raise FieldevalError for the first schema violation (deterministic order)."""
+    validator = jsonschema.Draft202012Validator(_schema())
+    errors = sorted(validator.iter_errors(cfg), key=lambda e: (list(map(str, e.absolute_path)), e.message))
+    if not errors:
+        return
+    err = errors[0]
+    path = list(err.absolute_path)
+    if err.validator == "additionalProperties":
+        extra = sorted(set(err.instance) - set(err.schema.get("properties", {})))
+        path = path + extra[:1]
+        allowed = ", ".join(sorted(err.schema.get("properties", {})))
+        message = f"unknown key (allowed here: {allowed})"
+    else:
+        message = err.message
+    line = _line_of(text, path) if text else None
+    loc = f"{source}:{line}" if line else source
+    raise FieldevalError(f"{loc}: {_where(path)}: {message}")
+
+
+def load_pipeline(path: str | Path) -> dict[str, Any]:
+    """Read, merge over DEFAULTS and validate a pipeline file. Adds ``_source`` (path)."""
+    path = Path(path)
+    if not path.is_file():
+        known = ", ".join(sorted(p.name for p in pipelines_dir().glob("*.toml")))
+        raise FieldevalError(f"pipeline file {path} does not exist (pipelines shipped with fieldeval: {known})")
+    text = path.read_text(encoding="utf-8")
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise FieldevalError(f"{path}: not valid TOML: {exc}") from None
+    validate_pipeline(raw, str(path), text)
+    cfg = _deep_merge(DEFAULTS, raw)
+    validate_pipeline(cfg, str(path), text)
+    n_nozzles = len(cfg["rig"]["nozzle_x_m"])
+    if sorted(cfg["rig"]["nozzle_x_m"]) != list(cfg["rig"]["nozzle_x_m"]):
+        raise FieldevalError(f"{path}:{_line_of(text, ['rig', 'nozzle_x_m'])}: [rig].nozzle_x_m must be in "
+                             f"increasing lateral order (nozzle 0 leftmost); got {cfg['rig']['nozzle_x_m']}")
+    if cfg["detect"]["detector"] == "cnn":
+        raise FieldevalError(f"{path}: [detect].detector = 'cnn' is not built yet in this version of fieldeval "
+                             "(only 'exg-otsu'); see the project's issue on learned detection")
+    cfg["_source"] = str(path)
+    cfg["_n_nozzles"] = n_nozzles
+    return cfg
+
+
+def resolve_pipeline_path(name_or_path: str) -> Path:
+    """A path as given, or a bare name looked up under pipelines/ (``zhou2021`` or ``zhou2021.toml``)."""
+    p = Path(name_or_path)
+    if p.is_file():
+        return p
+    stem = p.name if p.suffix else p.name + ".toml"
+    cand = pipelines_dir() / stem
+    return cand if cand.is_file() else p
+
+
+def stage_params(cfg: dict, sections: tuple[str, ...]) -> dict[str, Any]:
+    """The parts of a resolved pipeline a stage depends on (what its cache key hashes)."""
+    return {s: cfg[s] for s in sections}

@@ -1,0 +1,100 @@
+"""Replay one log through the stage graph and write its results.
+
+``run_log`` is what ``fieldeval run`` calls for each log. Outputs in ``out_dir``:
+``metrics.json`` (deterministic, apart from its ``performance`` section), ``manifest.json``
+(resolved pipeline, input hashes, package versions), and ``tables/<stage>.<table>.parquet``.
+"""
+
+from __future__ import annotations
+
+import platform
+import sys
+import time
+from importlib import metadata as importlib_metadata
+from pathlib import Path
+from typing import Any, Callable
+
+from . import __version__
+from .config import load_pipeline, resolve_pipeline_path
+from .errors import FieldevalError
+from .io import write_json, write_parquet
+from .logs.reader import open_log
+from .pipeline import file_sha256, run_stages
+from .stages import STAGES
+
+PACKAGES = ["numpy", "pandas", "pyarrow", "opencv-python-headless", "mcap", "mcap-ros2-support", "rosbags", "scipy"]
+METRICS_SCHEMA = "fieldeval/metrics/1"
+
+
+def pipeline_for_log(log, explicit: str | None) -> Path:
+    """The pipeline file: as given, else the one named in the log's ``fieldeval`` metadata."""
+    if explicit:
+        return resolve_pipeline_path(explicit)
+    name = log.metadata().get("fieldeval", {}).get("pipeline")
+    if not name:
+        raise FieldevalError(f"{log.path}: the log names no pipeline (no 'fieldeval' metadata record with a "
+                             "'pipeline' key); pass --pipeline FILE, e.g. --pipeline pipelines/zhou2021.toml")
+    path = resolve_pipeline_path(name)
+    if not path.is_file():
+        raise FieldevalError(f"{log.path}: the log names pipeline {name!r}, which is not under pipelines/; "
+                             "pass --pipeline FILE")
+    return path
+
+
+def package_versions() -> dict[str, str]:
+    out = {"python": platform.python_version(), "fieldeval": __version__}
+    for name in PACKAGES:
+        try:
+            out[name] = importlib_metadata.version(name)
+        except importlib_metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def run_log(log_path: str | Path, out_dir: str | Path, *, pipeline: str | None = None,
+            cache_dir: str | Path | None = None, progress: Callable[[str, str], None] | None = None) -> dict[str, Any]:
+    """Replay and evaluate one log; returns the metrics dict that was written."""
+    log_path = Path(log_path)
+    out_dir = Path(out_dir)
+    cache = Path(cache_dir) if cache_dir else out_dir / ".fieldeval-cache"
+    t_start = time.perf_counter()
+    with open_log(log_path) as log:
+        pipe_path = pipeline_for_log(log, pipeline)
+        cfg = load_pipeline(pipe_path)
+        log_sha = file_sha256(log_path)
+        result = run_stages(STAGES, log=log, log_key=log_sha, cfg=cfg, cache_dir=cache, progress=progress)
+        log_format = log.format
+    wall_s = time.perf_counter() - t_start
+    evaluation = result.outputs["evaluate"]
+    n_frames = int(len(result.outputs["detect"]["frames"]))
+    detect_s = result.seconds["detect"]
+    metrics = {
+        "schema": METRICS_SCHEMA,
+        "log": {"file": log_path.name, "sha256": log_sha, "format": log_format},
+        "pipeline": {"name": cfg["pipeline"]["name"], "file": pipe_path.name, "sha256": file_sha256(pipe_path)},
+        **evaluation["metrics"],
+        "performance": {
+            "note": "wall-clock figures of this run; the only section that differs between runs",
+            "frames": n_frames,
+            "frames_per_s": (n_frames / detect_s) if detect_s > 0 and not result.cached["detect"] else None,
+            "stage_seconds": result.seconds,
+            "stages_from_cache": result.cached,
+            "total_seconds": wall_s,
+        },
+    }
+    tables = out_dir / "tables"
+    for stage_name, outputs in result.outputs.items():
+        for name, value in outputs.items():
+            if hasattr(value, "to_parquet"):
+                write_parquet(tables / f"{stage_name}.{name}.parquet", value)
+    write_json(out_dir / "manifest.json", {
+        "fieldeval_version": __version__,
+        "command": " ".join(Path(a).name if i == 0 else a for i, a in enumerate(sys.argv)),
+        "log": {"path": str(log_path), "sha256": log_sha, "format": log_format},
+        "pipeline": {"path": str(pipe_path), "sha256": metrics["pipeline"]["sha256"],
+                     "resolved": {k: v for k, v in cfg.items() if not k.startswith("_")}},
+        "stage_keys": result.keys,
+        "packages": package_versions(),
+    })
+    write_json(out_dir / "metrics.json", metrics)
+    return metrics

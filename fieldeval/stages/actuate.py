@@ -1,0 +1,85 @@
+"""actuate: valve response and nozzle flow for the replayed and the recorded commands.
+
+Valve model (Zhou et al. 2021, Fig 2): a command issued at t reaches the valve after the
+command latency t_e; the valve is taken as fully open from t + t_e + Y1 (opening time) and
+closed from t' + t_e + Y2 after the close command at t'. Nozzle flow follows the orifice law
+Q = Q_n sqrt(P / P_n) at the boom pressure P, taken from the log's pressure topic (the
+nominal pressure when the log has none). The boom hydraulics under the pressure controller
+(the pressure a *different* valve sequence would have caused) belong to the hydraulics
+model; this stage uses the recorded pressure for both sequences.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from ..pipeline import stage
+
+NS = 1_000_000_000
+
+
+def valve_events(intervals: pd.DataFrame, p: dict) -> pd.DataFrame:
+    """Full-flow intervals at the nozzle: ``nozzle, t_on_ns, t_off_ns`` (dropped if empty)."""
+    t_on = intervals["t_open_ns"].to_numpy("int64") + round((p["command_latency_s"] + p["valve_open_s"]) * NS)
+    t_off = intervals["t_close_ns"].to_numpy("int64") + round((p["command_latency_s"] + p["valve_close_s"]) * NS)
+    ev = pd.DataFrame({"nozzle": intervals["nozzle"].to_numpy("int64"), "t_on_ns": t_on, "t_off_ns": t_off})
+    return ev[ev["t_off_ns"] > ev["t_on_ns"]].reset_index(drop=True)
+
+
+def orifice_flow_lpm(pressure_pa: np.ndarray, q_nominal_lpm: float, p_nominal_pa: float) -> np.ndarray:
+    """Orifice law Q = Q_n sqrt(P / P_n) (l/min); no flow at or below zero pressure."""
+    return q_nominal_lpm * np.sqrt(np.clip(np.asarray(pressure_pa, float), 0.0, None) / p_nominal_pa)
+
+
+def flow_series(events: pd.DataFrame, n_nozzles: int, pressure: pd.DataFrame | None, p: dict,
+                t_start_ns: int, t_end_ns: int) -> pd.DataFrame:
+    """Flow on a regular grid: targeted (open nozzles) and broadcast (all nozzles) in l/min.
+
+    Broadcast spraying = every nozzle open over the same stretch, at the same pressure.
+    """
+    step = int(round(NS / p["flow_grid_hz"]))
+    t = np.arange(t_start_ns, t_end_ns + step, step, dtype=np.int64)
+    if pressure is not None and len(pressure):
+        pres = np.interp(t.astype(float), pressure["t_ns"].to_numpy(float), pressure["pressure_pa"].to_numpy(float))
+    else:
+        pres = np.full(len(t), p["nominal_pressure_pa"])
+    q = orifice_flow_lpm(pres, p["nozzle_flow_lpm"], p["nominal_pressure_pa"])
+    n_open = np.zeros(len(t))
+    for on, off in zip(events["t_on_ns"], events["t_off_ns"]):
+        n_open += (t >= on) & (t < off)
+    return pd.DataFrame({"t_ns": t, "pressure_pa": pres, "n_open": n_open.astype(np.int64),
+                         "target_lpm": n_open * q, "broadcast_lpm": n_nozzles * q})
+
+
+def event_volume_l(events: pd.DataFrame, pressure: pd.DataFrame | None, p: dict) -> np.ndarray:
+    """Volume of each event (l): the orifice flow integrated over its open interval (1 ms steps)."""
+    out = np.zeros(len(events))
+    for k, (on, off) in enumerate(zip(events["t_on_ns"], events["t_off_ns"])):
+        t = np.linspace(on, off, max(2, int((off - on) / 1e6) + 1))
+        if pressure is not None and len(pressure):
+            pres = np.interp(t, pressure["t_ns"].to_numpy(float), pressure["pressure_pa"].to_numpy(float))
+        else:
+            pres = np.full(len(t), p["nominal_pressure_pa"])
+        q_l_per_s = orifice_flow_lpm(pres, p["nozzle_flow_lpm"], p["nominal_pressure_pa"]) / 60.0
+        out[k] = np.trapezoid(q_l_per_s, t / NS)
+    return out
+
+
+@stage(version=1, sections=("rig", "actuate"))
+def actuate(schedule: dict, read: dict, cfg) -> dict:
+    """Valve events and volumes for the replay (``events``) and the recorded commands
+    (``recorded_events``), and the flow series of the replay over the spraying stretch."""
+    p = cfg["actuate"]
+    pressure = read.get("pressure")
+    events = valve_events(schedule["intervals"], p)
+    events["volume_l"] = event_volume_l(events, pressure, p)
+    out = {"events": events}
+    if "recorded_intervals" in read:
+        rec = valve_events(read["recorded_intervals"], p)
+        rec["volume_l"] = event_volume_l(rec, pressure, p)
+        out["recorded_events"] = rec
+    if len(events):
+        out["flow"] = flow_series(events, cfg["_n_nozzles"], pressure, p,
+                                  int(events["t_on_ns"].min()), int(events["t_off_ns"].max()))
+    return out

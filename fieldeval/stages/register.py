@@ -1,0 +1,108 @@
+"""register: one record per physical plant from the frames that saw it, and its nozzle.
+
+Detections are joined frame by frame to the nearest plant already seen (centre distance in
+the odometry frame below ``match_distance_m``). Each plant is assigned to the nozzle whose
+zone holds its centre (Nasir Fig 4: zone boundaries halfway between nozzles). The decision
+frame ("trigger") is the first untruncated observation whose near edge has crossed Zhou's
+reference line (image row ``trigger_line_px``); the extent used for timing is the median
+of the observations up to and including it, so the replay stays causal.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from ..pipeline import stage
+
+
+def nozzle_for(x_m: np.ndarray, nozzle_x_m: list[float]) -> np.ndarray:
+    """Index of the nearest nozzle (Nasir Fig 4 zones)."""
+    nz = np.asarray(nozzle_x_m, float)
+    return np.abs(np.asarray(x_m, float)[:, None] - nz[None, :]).argmin(axis=1)
+
+
+def associate(gd: pd.DataFrame, match_distance_m: float) -> np.ndarray:
+    """Track id per ground detection (greedy nearest neighbour, one detection per track per frame)."""
+    track = np.full(len(gd), -1, dtype=np.int64)
+    cx = ((gd["x_min_m"] + gd["x_max_m"]) / 2).to_numpy()
+    cs = ((gd["s_near_m"] + gd["s_far_m"]) / 2).to_numpy()
+    centres: list[tuple[float, float]] = []  # running centre of each track
+    counts: list[int] = []
+    for _, idx in gd.groupby("frame_index", sort=True).indices.items():
+        idx = np.sort(idx)
+        if centres:
+            tc = np.array(centres)
+            d = np.hypot(cx[idx, None] - tc[None, :, 0], cs[idx, None] - tc[None, :, 1])
+            pairs = sorted((d[i, j], i, j) for i, j in zip(*np.nonzero(d < match_distance_m)))
+            used_det, used_track = set(), set()
+            for _, i, j in pairs:
+                if i in used_det or j in used_track:
+                    continue
+                used_det.add(i)
+                used_track.add(j)
+                track[idx[i]] = j
+        for i in range(len(idx)):
+            k = idx[i]
+            if track[k] < 0:
+                track[k] = len(centres)
+                centres.append((cx[k], cs[k]))
+                counts.append(1)
+            else:
+                j = track[k]
+                n = counts[j] + 1
+                centres[j] = (centres[j][0] + (cx[k] - centres[j][0]) / n, centres[j][1] + (cs[k] - centres[j][1]) / n)
+                counts[j] = n
+    return track
+
+
+def _plant_record(obs: pd.DataFrame, trigger_line_px: float) -> dict:
+    full = obs[~obs["truncated"]]
+    use = full if len(full) else obs
+    crossed = use[use["y_max_px"] >= trigger_line_px]
+    trig = crossed.iloc[0] if len(crossed) else use.iloc[-1]
+    upto = use[use["frame_index"] <= trig["frame_index"]]
+    return {
+        "n_observations": len(obs),
+        "n_untruncated": len(full),
+        "first_frame": int(obs["frame_index"].min()),
+        "last_frame": int(obs["frame_index"].max()),
+        "trigger_frame": int(trig["frame_index"]),
+        "trigger_stamp_ns": int(trig["stamp_ns"]),
+        "trigger_speed_m_s": float(trig["speed_m_s"]),
+        "x_min_m": float(upto["x_min_m"].median()),
+        "x_max_m": float(upto["x_max_m"].median()),
+        "s_near_m": float(upto["s_near_m"].median()),
+        "s_far_m": float(upto["s_far_m"].median()),
+        "s_near_all_m": float(use["s_near_m"].median()),
+        "s_far_all_m": float(use["s_far_m"].median()),
+    }
+
+
+@stage(version=1, sections=("rig", "register", "schedule"))
+def register(localize: dict, cfg) -> dict:
+    """Registered plants: ``plant_key`` (0..n-1 in order of first sight), extents in the
+    odometry frame, nozzle, and the trigger observation."""
+    gd = localize["ground_detections"]
+    params = cfg["register"]
+    cols = ["plant_key", "nozzle", "n_observations", "n_untruncated", "first_frame", "last_frame",
+            "trigger_frame", "trigger_stamp_ns", "trigger_speed_m_s", "x_min_m", "x_max_m",
+            "s_near_m", "s_far_m", "s_near_all_m", "s_far_all_m"]
+    if len(gd) == 0:
+        return {"plants": pd.DataFrame(columns=cols), "track_of_detection": pd.DataFrame(columns=["det_id", "track"])}
+    track = associate(gd, params["match_distance_m"])
+    records = []
+    for t, obs in gd.assign(track=track).groupby("track", sort=True):
+        if len(obs) < params["min_observations"]:
+            continue
+        records.append(_plant_record(obs.sort_values("frame_index"), cfg["schedule"]["trigger_line_px"]))
+    plants = pd.DataFrame(records)
+    if len(plants):
+        plants = plants.sort_values(["first_frame", "s_near_m"]).reset_index(drop=True)
+        plants.insert(0, "plant_key", np.arange(len(plants), dtype=np.int64))
+        centre = (plants["x_min_m"] + plants["x_max_m"]) / 2
+        plants.insert(1, "nozzle", nozzle_for(centre.to_numpy(), cfg["rig"]["nozzle_x_m"]).astype(np.int64))
+    else:
+        plants = pd.DataFrame(columns=cols)
+    return {"plants": plants[cols],
+            "track_of_detection": pd.DataFrame({"det_id": gd["det_id"].to_numpy(), "track": track})}

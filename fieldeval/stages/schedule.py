@@ -1,0 +1,105 @@
+"""schedule: valve open/close command times per nozzle, from the registered plants.
+
+Two timing models, both expressed with the physics of docs/conventions.md (a command issued
+at t reaches the ground as spray at t + t_e + Y1 + h/v_d):
+
+* ``delay_action`` (Zhou et al. 2021, Eq 6-7). At the decision frame (captured at t_c) the
+  plant's near edge is y_n ahead of the nozzle and its far edge y_f. The spray must start
+  landing when the nozzle is ``margin`` before the near edge and stop ``margin`` after the
+  far edge, so the open command goes out at
+  ``t_c + (y_n - margin)/v - Y1 - h/v_d - t_e`` (never before ``t_c + t_p``, the frame's
+  processing time) and the close command at ``t_c + (y_f + margin)/v - Y2 - h/v_d - t_e``.
+  Relative to the end of processing this is Eq 6's delay T_d; the open time is Eq 7's
+  T_a = (L + 2 margin)/v + Y1 - Y2. The extracted Eq 6-7 print ``l x r_p`` and ``L / r_p``
+  for pixel-to-mm conversions, add ``t_p`` with the wrong sign and drop the division by v
+  in Eq 7; the physics above is what they describe.
+* ``distance_trigger`` (Nasir et al. 2023, Eq 6-7). The nozzle of the plant's row opens when
+  the encoder distance from the nozzle to the plant centre falls to L/2 (the near edge
+  reaches the nozzle) and stays open T = L/v (Eq 7), with no latency compensation.
+
+Overlapping commands on one nozzle are merged into one open interval.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from ..pipeline import stage
+from .localize import distance_at, speed_at
+
+NS = 1_000_000_000
+
+
+def delay_action_times(plants: pd.DataFrame, odo: pd.DataFrame, p: dict, nozzle_height_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Open and close command times (ns) of Zhou's delay/action model (Eq 6-7, see module doc)."""
+    t_c = plants["trigger_stamp_ns"].to_numpy(np.float64)
+    v = np.maximum(plants["trigger_speed_m_s"].to_numpy(float), 1e-3)
+    s_boom = distance_at(odo, t_c)
+    y_near = plants["s_near_m"].to_numpy() - s_boom
+    y_far = plants["s_far_m"].to_numpy() - s_boom
+    flight = nozzle_height_m / p["droplet_speed_m_s"]
+    t_open = t_c + ((y_near - p["margin_m"]) / v - p["valve_open_s"] - flight - p["command_latency_s"]) * NS
+    t_close = t_c + ((y_far + p["margin_m"]) / v - p["valve_close_s"] - flight - p["command_latency_s"]) * NS
+    t_open = np.maximum(t_open, t_c + p["processing_time_s"] * NS)
+    t_close = np.maximum(t_close, t_open + p["min_open_s"] * NS)
+    return t_open, t_close
+
+
+def distance_trigger_times(plants: pd.DataFrame, odo: pd.DataFrame, p: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Nasir Eq 6-7: open at the first encoder sample (after processing) with d <= L/2, open for L/v."""
+    t_enc = odo["t_ns"].to_numpy(np.float64)
+    s_enc = odo["s_m"].to_numpy()
+    t_ready = plants["trigger_stamp_ns"].to_numpy(np.float64) + p["processing_time_s"] * NS
+    s_near = plants["s_near_m"].to_numpy()
+    length = plants["s_far_m"].to_numpy() - s_near
+    # first encoder sample with s >= s_near (s is non-decreasing up to noise: use the running max)
+    s_run = np.maximum.accumulate(s_enc)
+    i_dist = np.searchsorted(s_run, s_near, side="left")
+    i_ready = np.searchsorted(t_enc, t_ready, side="left")
+    i = np.minimum(np.maximum(i_dist, i_ready), len(t_enc) - 1)
+    t_open = t_enc[i]
+    v = np.maximum(speed_at(odo, t_open, p["speed_window_s"]), 1e-3)
+    t_close = t_open + np.maximum(length / v, p["min_open_s"]) * NS
+    return t_open, t_close
+
+
+def merge_intervals(cmds: pd.DataFrame) -> pd.DataFrame:
+    """Union of overlapping open intervals per nozzle: ``nozzle, t_open_ns, t_close_ns, n_plants``."""
+    rows = []
+    for nozzle, g in cmds.sort_values(["nozzle", "t_open_ns"]).groupby("nozzle", sort=True):
+        cur = None
+        for o, c in zip(g["t_open_ns"], g["t_close_ns"]):
+            if cur and o <= cur[1]:
+                cur[1] = max(cur[1], c)
+                cur[2] += 1
+            else:
+                if cur:
+                    rows.append((nozzle, *cur))
+                cur = [o, c, 1]
+        if cur:
+            rows.append((nozzle, *cur))
+    return pd.DataFrame(rows, columns=["nozzle", "t_open_ns", "t_close_ns", "n_plants"]).astype("int64")
+
+
+@stage(version=1, sections=("rig", "schedule"))
+def schedule(register: dict, localize: dict, cfg) -> dict:
+    """Commands per plant (``commands``) and the merged valve intervals (``intervals``)."""
+    plants = register["plants"]
+    p = cfg["schedule"]
+    odo = localize["odometry"]
+    if len(plants) == 0:
+        t_open = t_close = np.zeros(0)
+    elif p["model"] == "delay_action":
+        t_open, t_close = delay_action_times(plants, odo, p, cfg["rig"]["nozzle_height_m"])
+    else:
+        t_open, t_close = distance_trigger_times(plants, odo, p)
+    t_ready = plants["trigger_stamp_ns"].to_numpy(np.float64) + p["processing_time_s"] * NS if len(plants) else t_open
+    commands = pd.DataFrame({
+        "plant_key": plants["plant_key"].to_numpy("int64"),
+        "nozzle": plants["nozzle"].to_numpy("int64"),
+        "t_open_ns": np.round(t_open).astype("int64"),
+        "t_close_ns": np.round(t_close).astype("int64"),
+        "late": t_open <= t_ready + 0.5,  # clamped to the end of processing: the spray starts late
+    })
+    return {"commands": commands, "intervals": merge_intervals(commands[["nozzle", "t_open_ns", "t_close_ns"]])}
