@@ -103,9 +103,7 @@ def evaluate(read: dict, detect: dict, register: dict, schedule: dict, actuate: 
         metrics["spray_deviation"] = {"d_u_mm": summary(d_u), "d_l_mm": summary(d_l),
                                       "pooled_mm": summary(np.concatenate([d_u, d_l])),
                                       "pose_source": footprint["pose_source"]["source"]}
-        correct = stats.correct_spray(dev)
-        correct["n_stray_sprays"] = int(len(deviation.stray_bands(read["gt_plants"], footprint["bands"])))
-        metrics["correct_spray"] = correct
+        metrics["correct_spray"] = stats.correct_spray(dev, deviation.stray_bands(read["gt_plants"], footprint["bands"]))
     else:
         reason = "the log has no ground-truth plant extents (role gt_plants)"
         metrics["spray_deviation"] = _unavailable(reason)

@@ -1,0 +1,144 @@
+"""``fieldeval tables``: the papers' tables and figures regenerated from logs.
+
+zhou2021: Table 1 (pooled d_u/d_l per experiment E1-E3, and each separately), the paper
+versus measured comparison, the correct-spray / saving summary next to the paper's
+99.1 % and 46.8 %, Fig 15 (deviation boxes) and Fig 16 (instantaneous and accumulated
+volume). nasir2023: the run summary of the tobacco log (savings, correct spray, detection).
+Each table is written as Markdown, LaTeX and CSV, and all of a paper's tables together
+as ``tables.json``.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Callable
+
+import pandas as pd
+
+from ..errors import FieldevalError
+from ..run import run_log
+from .figures import plot_deviation_boxes, plot_volume
+from .tables import (TABLE1_COLUMNS, COMPARISON_COLUMNS, run_summary_rows, write_table, write_tables_json,
+                     zhou_table1_comparison, zhou_table1_rows)
+
+SAMPLE_LOGS = {
+    "zhou2021": {"E1": "zhou2021_E1.mcap", "E2": "zhou2021_E2.mcap", "E3": "zhou2021_E3.mcap"},
+    "nasir2023": {"tobacco": "nasir2023_tobacco.mcap"},
+}
+
+#: What the papers report for the run summary (fractions).
+PAPER_SUMMARY = {
+    "zhou2021": {"experiment": "paper (Zhou 2021)", "n_targets": 530, "n_correct": 525,
+                 "correct_rate": 525 / 530, "saving": 0.468},
+    "nasir2023": {"experiment": "paper (Nasir 2023)", "saving": 0.60},
+}
+
+SUMMARY_COLUMNS = ["experiment", "n_targets", "n_correct", "correct_rate", "correct_rate_ci95",
+                   "full_coverage_rate", "n_stray_sprays", "saving", "precision", "recall", "f1"]
+
+
+def sample_logs_dir() -> Path:
+    return Path(__file__).resolve().parent.parent.parent / "sample_logs"
+
+
+def _logs_for(paper: str, logs: list[str] | None) -> dict[str, Path]:
+    names = list(SAMPLE_LOGS[paper])
+    if logs:
+        if paper == "zhou2021" and len(logs) != len(names):
+            raise FieldevalError(f"--logs for zhou2021 takes {len(names)} logs, one per experiment "
+                                 f"({' '.join(names)}), got {len(logs)}")
+        if paper == "zhou2021":
+            return {n: Path(p) for n, p in zip(names, logs)}
+        return {Path(p).stem: Path(p) for p in logs}
+    found = {n: sample_logs_dir() / f for n, f in SAMPLE_LOGS[paper].items()}
+    missing = [str(p) for p in found.values() if not p.exists()]
+    if missing:
+        raise FieldevalError("sample logs missing: " + ", ".join(missing)
+                             + " (regenerate with `fieldeval simulate --scenario NAME --out FILE`)")
+    return found
+
+
+def _run_all(logs: dict[str, Path], runs_dir: Path, progress: bool) -> dict[str, tuple[dict, Path]]:
+    out = {}
+    for name, log in logs.items():
+        run_dir = runs_dir / name
+        if progress:
+            print(f"  running {log} -> {run_dir}", file=sys.stderr, flush=True)
+        out[name] = (run_log(log, run_dir, cache_dir=runs_dir / ".cache"), run_dir)
+    return out
+
+
+def _table(path: Path) -> pd.DataFrame | None:
+    return pd.read_parquet(path) if path.is_file() else None
+
+
+def _summary_rows(paper: str, metrics: dict[str, dict]) -> list[dict]:
+    ref = {c: PAPER_SUMMARY[paper].get(c) for c in SUMMARY_COLUMNS}
+    return run_summary_rows(metrics) + [ref]
+
+
+def zhou2021(out_dir: Path, logs: list[str] | None, runs_dir: Path, progress: bool) -> list[Path]:
+    runs = _run_all(_logs_for("zhou2021", logs), runs_dir, progress)
+    metrics = {name: m for name, (m, _) in runs.items()}
+    tables = {
+        "table1": zhou_table1_rows(metrics, "pooled"),
+        "table1_d_u": zhou_table1_rows(metrics, "d_u"),
+        "table1_d_l": zhou_table1_rows(metrics, "d_l"),
+        "table1_vs_paper": zhou_table1_comparison(metrics, which="pooled"),
+        "summary": _summary_rows("zhou2021", metrics),
+    }
+    captions = {
+        "table1": "Descriptive statistics for spray deviation (mm), d_u and d_l pooled (Zhou et al. 2021, Table 1).",
+        "table1_d_u": "Spray deviation d_u (mm) per experiment.",
+        "table1_d_l": "Spray deviation d_l (mm) per experiment.",
+        "table1_vs_paper": "Table 1: paper versus this replay (mm).",
+        "summary": "Correct spray action, coverage, saving versus uniform spray and detection per experiment.",
+    }
+    columns = {"table1": TABLE1_COLUMNS, "table1_d_u": TABLE1_COLUMNS, "table1_d_l": TABLE1_COLUMNS,
+               "table1_vs_paper": COMPARISON_COLUMNS, "summary": SUMMARY_COLUMNS}
+    written: list[Path] = []
+    for name, rows in tables.items():
+        digits = {"*": 1, "correct_rate": 3, "saving": 3, "precision": 3, "recall": 3, "f1": 3,
+                  "full_coverage_rate": 3, "correct_rate_ci95": 3}
+        written += write_table(rows, columns[name], out_dir, name, caption=captions[name], float_digits=digits).values()
+    written.append(write_tables_json(tables, out_dir / "tables.json"))
+
+    devs, flows = {}, {}
+    for name, (_, run_dir) in runs.items():
+        dev = _table(run_dir / "tables" / "evaluate.plant_deviations.parquet")
+        if dev is not None:
+            devs[name] = {"d_u": dev["d_u_mm"].to_numpy(), "d_l": dev["d_l_mm"].to_numpy()}
+        flow = _table(run_dir / "tables" / "actuate.flow.parquet")
+        if flow is not None:
+            flows[name] = pd.DataFrame({"t_s": (flow["t_ns"] - flow["t_ns"].iloc[0]) / 1e9,
+                                        "target_lpm": flow["target_lpm"], "broadcast_lpm": flow["broadcast_lpm"]})
+    if devs:
+        written.append(plot_deviation_boxes(devs, out_dir / "fig15_spray_deviation.png"))
+    if flows:
+        written.append(plot_volume(flows, out_dir / "fig16_volume.png"))
+    return written
+
+
+def nasir2023(out_dir: Path, logs: list[str] | None, runs_dir: Path, progress: bool) -> list[Path]:
+    runs = _run_all(_logs_for("nasir2023", logs), runs_dir, progress)
+    metrics = {name: m for name, (m, _) in runs.items()}
+    tables = {"summary": _summary_rows("nasir2023", metrics)}
+    written = list(write_table(tables["summary"], SUMMARY_COLUMNS, out_dir, "summary",
+                               caption="Targeted spraying of the tobacco log: correct spray, saving, detection.",
+                               float_digits={"*": 3}).values())
+    written.append(write_tables_json(tables, out_dir / "tables.json"))
+    return written
+
+
+PAPERS: dict[str, Callable[..., list[Path]]] = {"zhou2021": zhou2021, "nasir2023": nasir2023}
+
+
+def build_paper_tables(paper: str, out_dir: str | Path, *, logs: list[str] | None = None,
+                       runs_dir: str | Path | None = None, progress: bool = True) -> list[Path]:
+    """Run the paper's logs (default: the committed sample logs) and write its tables/figures."""
+    if paper not in PAPERS:
+        raise FieldevalError(f"unknown paper {paper!r} (known: {', '.join(PAPERS)})")
+    out_dir = Path(out_dir)
+    runs = Path(runs_dir) if runs_dir else out_dir.parent / ".runs" / paper
+    return PAPERS[paper](out_dir, logs, runs, progress)
