@@ -17,6 +17,10 @@ from .errors import FieldevalError
 #: Modules that contribute sub-commands, in the order their commands are listed.
 SUBCOMMAND_MODULES = [
     "fieldeval.commands",
+    "fieldeval.logs.cli",
+    "fieldeval.sim.cli",
+    "fieldeval.hydraulics.cli",
+    "fieldeval.spray.cli",
 ]
 
 
