@@ -27,7 +27,7 @@ SPEED = 0.5  # m/s
 FPS = 100
 W, H, F, CX, CY = 320, 240, 200.0, 159.5, 119.5
 CAM_H, CAM_Y = 1.0, 0.5
-PLANT = {"plant_id": 7, "row": 0, "x_min_m": -0.05, "x_max_m": 0.05, "y_min_m": 1.0, "y_max_m": 1.15}
+PLANT = {"id": 7, "row": 0, "x_min_m": -0.05, "x_max_m": 0.05, "y_min_m": 1.0, "y_max_m": 1.15}
 
 PIPELINE = """
 [pipeline]
@@ -124,7 +124,9 @@ def test_deviation_matches_hand_computation(handmade):
     assert dev["d_l_mm"]["mean"] == pytest.approx(15.0, abs=1.0)
     assert dev["d_u_mm"]["mean"] == pytest.approx(15.0, abs=1.0)
     assert m["correct_spray"]["n_correct"] == 1 and m["correct_spray"]["n_targets"] == 1
-    assert m["detection"]["precision"] == 1.0 or m["detection"].get("available") is False
+    assert m["registration"]["n_plants"] == 1  # truncated views at the image border join the same plant
+    assert m["detection"] == {"available": False,
+                              "reason": "the log has no per-frame ground-truth boxes (role gt_boxes)"}
 
 
 def test_volume_matches_orifice_flow(handmade):

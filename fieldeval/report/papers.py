@@ -34,6 +34,8 @@ PAPER_SUMMARY = {
     "nasir2023": {"experiment": "paper (Nasir 2023)", "saving": 0.60},
 }
 
+DEPOSITION_COLUMNS = ["height_m", "droplets", "deposition_rate", "deposition_rate_std", "cv", "cv_std"]
+
 SUMMARY_COLUMNS = ["experiment", "n_targets", "n_correct", "correct_rate", "correct_rate_ci95",
                    "full_coverage_rate", "n_stray_sprays", "saving", "precision", "recall", "f1"]
 
@@ -117,6 +119,23 @@ def zhou2021(out_dir: Path, logs: list[str] | None, runs_dir: Path, progress: bo
         written.append(plot_deviation_boxes(devs, out_dir / "fig15_spray_deviation.png"))
     if flows:
         written.append(plot_volume(flows, out_dir / "fig16_volume.png"))
+    written += deposition_sweep(out_dir, tables)
+    return written
+
+
+def deposition_sweep(out_dir: Path, tables: dict[str, list[dict]]) -> list[Path]:
+    """Zhou Fig 11-13: the paper's spray-height sweep (heights 0.1-0.5 m, 5-100 droplets,
+    10 repeats); adds table ``deposition`` and rewrites tables.json."""
+    from ..spray.sweep import PAPER_DROPLET_COUNTS, PAPER_HEIGHTS_M, PAPER_REPEATS, run_sweep, write_sweep_outputs
+
+    rows = run_sweep(PAPER_HEIGHTS_M, PAPER_DROPLET_COUNTS, PAPER_REPEATS, seed=0)
+    tables["deposition"] = [{k: r[k] for k in DEPOSITION_COLUMNS} for r in rows]
+    written = list(write_table(tables["deposition"], DEPOSITION_COLUMNS, out_dir, "deposition",
+                               caption="Deposition rate xi (Eq 20) and c_v (Eq 21-22) by spray height and "
+                                       "droplets per step (Zhou et al. 2021, Fig 11).",
+                               float_digits={"*": 3, "height_m": 1}).values())
+    written += [p for p in write_sweep_outputs(rows, out_dir, seed=0).values() if p.suffix == ".png"]
+    written.append(write_tables_json(tables, out_dir / "tables.json"))
     return written
 
 

@@ -1,7 +1,10 @@
 """detect: plant boxes in pixels for every frame (Zhou et al. 2021, Eq 1-3).
 
 A detector is any callable ``image_bgr (H x W x 3 uint8) -> (n, 5) float array`` of
-``x_min, y_min, x_max, y_max, score`` in the pixels of the image it was given. The classical
+``x_min, y_min, x_max, y_max, score`` in pixel-edge coordinates of the image it was given
+(pixel i covers [i, i+1), as OpenCV's component stats and COCO boxes). The stage converts
+them to the camera model's convention, where pixel centres sit at integers, at full
+resolution: ``u = r * edge - 0.5`` for a decode reduction r. The classical
 one is ExG + Otsu + connected components + merging by centre distance; a learned detector
 plugs in through :func:`make_detector`.
 """
@@ -141,8 +144,8 @@ def detect(log, cfg) -> dict:
         h, w = img.shape[:2]
         frame_rows.append((frame.index, frame.stamp_ns, frame.log_time_ns, w * reduction, h * reduction, "ok", len(boxes)))
         for b in boxes:
-            det_rows.append((frame.index, frame.stamp_ns, b[0] * reduction, b[1] * reduction,
-                             b[2] * reduction, b[3] * reduction, b[4]))
+            x0, y0, x1, y1 = (float(c) * reduction - 0.5 for c in b[:4])
+            det_rows.append((frame.index, frame.stamp_ns, x0, y0, x1, y1, float(b[4])))
     frames = pd.DataFrame(frame_rows, columns=["frame_index", "stamp_ns", "log_time_ns", "width_px",
                                                "height_px", "status", "n_detections"])
     frames = frames.astype({"frame_index": "int64", "stamp_ns": "int64", "log_time_ns": "int64",

@@ -1,7 +1,7 @@
 """register: one record per physical plant from the frames that saw it, and its nozzle.
 
-Detections are joined frame by frame to the nearest plant already seen (centre distance in
-the odometry frame below ``match_distance_m``). Each plant is assigned to the nozzle whose
+Detections are joined frame by frame to the plant already seen whose ground box they
+overlap most, or whose centre is nearest (below ``match_distance_m``), in the odometry frame. Each plant is assigned to the nozzle whose
 zone holds its centre (Nasir Fig 4: zone boundaries halfway between nozzles). The decision
 frame ("trigger") is the first untruncated observation whose near edge has crossed Zhou's
 reference line (image row ``trigger_line_px``); the extent used for timing is the median
@@ -22,19 +22,30 @@ def nozzle_for(x_m: np.ndarray, nozzle_x_m: list[float]) -> np.ndarray:
     return np.abs(np.asarray(x_m, float)[:, None] - nz[None, :]).argmin(axis=1)
 
 
-def associate(gd: pd.DataFrame, match_distance_m: float) -> np.ndarray:
-    """Track id per ground detection (greedy nearest neighbour, one detection per track per frame)."""
+def associate(gd: pd.DataFrame, match_distance_m: float, min_overlap: float = 0.3) -> np.ndarray:
+    """Track id per ground detection, frame by frame (one detection per track per frame).
+
+    A detection joins the track whose last ground box it overlaps most (intersection over
+    the smaller area >= ``min_overlap``: a box cut by the image border is part of the whole
+    plant) or, failing that, whose last centre is within ``match_distance_m``. Plants do
+    not move, so boxes are compared in the odometry frame. Greedy by best score; ties by
+    input order, so the result is deterministic.
+    """
+    box = gd[["x_min_m", "x_max_m", "s_near_m", "s_far_m"]].to_numpy(float)
+    area = np.maximum((box[:, 1] - box[:, 0]) * (box[:, 3] - box[:, 2]), 1e-12)
+    centre = np.column_stack([(box[:, 0] + box[:, 1]) / 2, (box[:, 2] + box[:, 3]) / 2])
     track = np.full(len(gd), -1, dtype=np.int64)
-    cx = ((gd["x_min_m"] + gd["x_max_m"]) / 2).to_numpy()
-    cs = ((gd["s_near_m"] + gd["s_far_m"]) / 2).to_numpy()
-    centres: list[tuple[float, float]] = []  # running centre of each track
-    counts: list[int] = []
+    last: list[int] = []  # detection index of each track's latest observation
     for _, idx in gd.groupby("frame_index", sort=True).indices.items():
         idx = np.sort(idx)
-        if centres:
-            tc = np.array(centres)
-            d = np.hypot(cx[idx, None] - tc[None, :, 0], cs[idx, None] - tc[None, :, 1])
-            pairs = sorted((d[i, j], i, j) for i, j in zip(*np.nonzero(d < match_distance_m)))
+        if last:
+            lb = np.array(last)
+            ix = np.clip(np.minimum(box[idx, None, 1], box[None, lb, 1]) - np.maximum(box[idx, None, 0], box[None, lb, 0]), 0, None)
+            iy = np.clip(np.minimum(box[idx, None, 3], box[None, lb, 3]) - np.maximum(box[idx, None, 2], box[None, lb, 2]), 0, None)
+            overlap = ix * iy / np.minimum(area[idx, None], area[None, lb])
+            dist = np.hypot(centre[idx, None, 0] - centre[None, lb, 0], centre[idx, None, 1] - centre[None, lb, 1])
+            score = np.where(overlap >= min_overlap, 1.0 + overlap, np.where(dist < match_distance_m, 1.0 - dist / match_distance_m, 0.0))
+            pairs = sorted(((-score[i, j], i, j) for i, j in zip(*np.nonzero(score > 0))))
             used_det, used_track = set(), set()
             for _, i, j in pairs:
                 if i in used_det or j in used_track:
@@ -42,17 +53,11 @@ def associate(gd: pd.DataFrame, match_distance_m: float) -> np.ndarray:
                 used_det.add(i)
                 used_track.add(j)
                 track[idx[i]] = j
-        for i in range(len(idx)):
-            k = idx[i]
+                last[j] = idx[i]
+        for k in idx:
             if track[k] < 0:
-                track[k] = len(centres)
-                centres.append((cx[k], cs[k]))
-                counts.append(1)
-            else:
-                j = track[k]
-                n = counts[j] + 1
-                centres[j] = (centres[j][0] + (cx[k] - centres[j][0]) / n, centres[j][1] + (cs[k] - centres[j][1]) / n)
-                counts[j] = n
+                track[k] = len(last)
+                last.append(k)
     return track
 
 
