@@ -1,0 +1,420 @@
+"""MCAP read chunk by chunk, so that damage costs only the chunks it touches.
+
+mcap's own ``SeekingReader`` stops at the first bad chunk (``CRCValidationError``, a zstd
+error, ``struct.error``) and cannot open a file whose footer is cut off. Here a file is
+indexed either from its summary section or, when that is unreadable, by a linear scan of
+record headers (chunk payloads are skipped, not decompressed); each chunk is then loaded
+on its own (length checks, decompression, CRC), and a chunk that fails is reported as a
+:class:`Damage` and skipped. The lost messages are counted from the chunk's message-index
+records, which lie outside the chunk.
+
+Messages come out in log-time order with ties broken by file position, through a heap
+that holds at most the chunks that overlap in time (usually one): constant memory.
+Payloads are ``memoryview`` slices of the decompressed chunk, never copied.
+"""
+
+from __future__ import annotations
+
+import heapq
+import io
+import struct
+import zlib
+from dataclasses import dataclass, field
+from typing import IO, Callable, Iterable, Iterator
+
+from mcap.data_stream import ReadDataStream
+from mcap.records import Channel, Metadata, Schema
+
+MAGIC = b"\x89MCAP0\r\n"
+
+OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE = 0x01, 0x02, 0x03, 0x04, 0x05
+OP_CHUNK, OP_MESSAGE_INDEX, OP_CHUNK_INDEX, OP_ATTACHMENT = 0x06, 0x07, 0x08, 0x09
+OP_ATTACHMENT_INDEX, OP_STATISTICS, OP_METADATA, OP_METADATA_INDEX = 0x0A, 0x0B, 0x0C, 0x0D
+OP_SUMMARY_OFFSET, OP_DATA_END = 0x0E, 0x0F
+
+_REC = struct.Struct("<BQ")          # opcode, record length
+_MSG = struct.Struct("<HIQQ")        # channel id, sequence, log time, publish time
+_CHUNK_HEAD = struct.Struct("<QQQI")  # start, end, uncompressed size, uncompressed crc
+_U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
+
+#: A run of un-chunked top-level messages is loaded in pieces of at most this size.
+RUN_BYTES = 4 * 1024 * 1024
+
+
+@dataclass
+class Unit:
+    """One loadable piece of the data section: a Chunk record, or a run of top-level
+    (un-chunked) records that is read straight from the file."""
+
+    offset: int                 # byte offset of the chunk record (or of the run)
+    length: int                 # bytes, including opcode and length prefix
+    start_ns: int
+    end_ns: int
+    is_chunk: bool = True
+    message_index_offsets: dict[int, int] = field(default_factory=dict)
+    channel_counts: dict[int, int] | None = None   # channel id -> messages, when known
+
+
+@dataclass(frozen=True)
+class Damage:
+    """A part of an MCAP file that could not be read."""
+
+    offset: int                 # byte offset where the damage starts
+    reason: str                 # e.g. "chunk CRC mismatch", "file ends inside a Chunk record"
+    start_ns: int | None        # log-time range of the lost messages, when known
+    end_ns: int | None
+    lost_by_channel: dict[int, int] | None   # None: count unknown
+    to_end_of_file: bool = False   # nothing after `offset` could be read
+
+    @property
+    def lost(self) -> int | None:
+        return None if self.lost_by_channel is None else sum(self.lost_by_channel.values())
+
+
+@dataclass
+class McapIndex:
+    schemas: dict[int, Schema]
+    channels: dict[int, Channel]
+    units: list[Unit]                       # sorted by (start_ns, offset)
+    metadata: list[tuple[str, dict[str, str]]]
+    channel_counts: dict[int, int] | None   # from Statistics (None: absent)
+    start_ns: int | None
+    end_ns: int | None
+    damage: list[Damage]                    # found while indexing (scan mode)
+    from_summary: bool
+
+
+class UnitError(Exception):
+    """A chunk that cannot be read; the message says why."""
+
+
+def _read_exact(f: IO[bytes], offset: int, n: int) -> bytes:
+    f.seek(offset)
+    data = f.read(n)
+    if len(data) != n:
+        raise UnitError(f"file ends at byte {offset + len(data)}, {n - len(data)} bytes short")
+    return data
+
+
+def index_from_summary(f: IO[bytes], size: int) -> McapIndex | None:
+    """Index a healthy file from its summary section; None when the footer or summary is
+    missing, unreadable or has no chunk index (then :func:`index_by_scan` is needed)."""
+    from mcap.reader import SeekingReader
+
+    if size < 2 * len(MAGIC) + 9:
+        return None
+    try:
+        f.seek(size - len(MAGIC))
+        if f.read(len(MAGIC)) != MAGIC:
+            return None
+        f.seek(0)
+        summary = SeekingReader(f).get_summary()
+        if summary is None:
+            return None
+        if not _summary_crc_ok(f, size):
+            return None                          # damaged summary: the scan does not need it
+        stats = summary.statistics
+        has_messages = stats is None or stats.message_count > 0
+        if has_messages and not summary.chunk_indexes:
+            return None                          # un-chunked file: only a scan finds messages
+        used = set(stats.channel_message_counts) if stats is not None else set()
+        for ci in summary.chunk_indexes:
+            used.update(ci.message_index_offsets)
+        if (has_messages and not summary.channels) or not used <= set(summary.channels) or any(
+                c.schema_id and c.schema_id not in summary.schemas for c in summary.channels.values()):
+            return None                          # records only inside chunks (repeat_* off)
+        units = [Unit(ci.chunk_start_offset, ci.chunk_length, ci.message_start_time,
+                      ci.message_end_time, True, dict(ci.message_index_offsets))
+                 for ci in summary.chunk_indexes]
+        metadata = []
+        for mi in summary.metadata_indexes:
+            body = _read_exact(f, mi.offset, mi.length)
+            op, _ = _REC.unpack_from(body, 0)
+            if op != OP_METADATA:
+                return None
+            rec = Metadata.read(ReadDataStream(io.BytesIO(body[9:])))
+            metadata.append((rec.name, dict(rec.metadata)))
+    except Exception:       # any damage in footer/summary: fall back to the scan
+        return None
+    units.sort(key=lambda u: (u.start_ns, u.offset))
+    if stats is not None:
+        counts = dict(stats.channel_message_counts)
+        start = stats.message_start_time if stats.message_count else None
+        end = stats.message_end_time if stats.message_count else None
+    else:
+        counts = None
+        start = min((u.start_ns for u in units), default=None)
+        end = max((u.end_ns for u in units), default=None)
+    return McapIndex(dict(summary.schemas), dict(summary.channels), units, metadata, counts,
+                     start, end, [], True)
+
+
+def _summary_crc_ok(f: IO[bytes], size: int) -> bool:
+    """The footer's summary CRC: all bytes from the summary start through the footer's
+    summary_offset_start field (0 = not written)."""
+    footer_at = size - len(MAGIC) - 29            # opcode, length, 8 + 8 + 4 bytes
+    head = _read_exact(f, footer_at, 29)
+    op, _, summary_start, _, crc = struct.unpack("<BQQQI", head)
+    if op != OP_FOOTER or not 0 < summary_start <= footer_at:
+        return op == OP_FOOTER and summary_start == 0
+    if crc == 0:
+        return True
+    f.seek(summary_start)
+    value, left = 0, footer_at + 25 - summary_start
+    while left > 0:
+        block = f.read(min(left, 1 << 20))
+        if not block:
+            return False
+        value = zlib.crc32(block, value)
+        left -= len(block)
+    return value == crc
+
+
+def _chunk_head(body: bytes) -> tuple[int, int, int, int, str, int]:
+    """(start, end, uncompressed size, crc, compression, records length) of a Chunk body."""
+    start, end, usize, crc = _CHUNK_HEAD.unpack_from(body, 0)
+    (clen,) = _U32.unpack_from(body, 28)
+    compression = bytes(body[32:32 + clen]).decode("utf-8")
+    (rlen,) = _U64.unpack_from(body, 32 + clen)
+    return start, end, usize, crc, compression, rlen
+
+
+def index_by_scan(f: IO[bytes], size: int) -> McapIndex:
+    """Index a file by walking its top-level records from the start, reading only record
+    headers (and small records). Stops at the footer, at the data-end record, or at the
+    first record that is cut off or unreadable, which is reported as damage."""
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    units: list[Unit] = []
+    metadata: list[tuple[str, dict[str, str]]] = []
+    damage: list[Damage] = []
+    run: Unit | None = None
+    last_chunk: Unit | None = None
+    pos = len(MAGIC)
+    f.seek(0)
+    if f.read(len(MAGIC)) != MAGIC:
+        raise UnitError("no MCAP magic at the start of the file")
+
+    def stop(reason: str, unit_start: int | None = None, unit_end: int | None = None) -> None:
+        damage.append(Damage(pos, reason, unit_start, unit_end, None, to_end_of_file=True))
+
+    while True:
+        f.seek(pos)
+        head = f.read(9)
+        if len(head) == 0:
+            stop("file ends without a footer (truncated)")
+            break
+        if len(head) < 9:
+            stop("file ends inside a record header (truncated)")
+            break
+        op, length = _REC.unpack(head)
+        if op == 0 or OP_DATA_END < op < 0x80:      # 0x80..0xff: private records, skipped
+            stop(f"unreadable record (opcode 0x{op:02x})")
+            break
+        if pos + 9 + length > size:
+            if op == OP_CHUNK:
+                part = f.read(min(length, 64))
+                try:
+                    start, end, *_ = _chunk_head(part)
+                    stop("file ends inside a Chunk record (truncated)", start, end)
+                except Exception:
+                    stop("file ends inside a Chunk record (truncated)")
+            else:
+                stop(f"file ends inside a record (opcode 0x{op:02x}, truncated)")
+            break
+        if op != OP_MESSAGE and op not in (OP_SCHEMA, OP_CHANNEL):
+            run = None
+        try:
+            if op == OP_CHUNK:
+                start, end, *_ = _chunk_head(f.read(min(length, 64 + 1024)))
+                last_chunk = Unit(pos, 9 + length, start, end, True)
+                units.append(last_chunk)
+            elif op == OP_MESSAGE_INDEX:
+                body = f.read(length)
+                (channel_id,) = _U16.unpack_from(body, 0)
+                if last_chunk is not None:
+                    last_chunk.message_index_offsets[channel_id] = pos
+            elif op in (OP_SCHEMA, OP_CHANNEL, OP_METADATA):
+                stream = ReadDataStream(io.BytesIO(f.read(length)))
+                if op == OP_SCHEMA:
+                    rec = Schema.read(stream)
+                    schemas[rec.id] = rec
+                elif op == OP_CHANNEL:
+                    rec = Channel.read(stream)
+                    channels[rec.id] = rec
+                else:
+                    rec = Metadata.read(stream)
+                    metadata.append((rec.name, dict(rec.metadata)))
+            elif op == OP_MESSAGE:
+                if length < _MSG.size:
+                    raise ValueError("message record too short")
+                channel_id, _, log_time, _ = _MSG.unpack(f.read(_MSG.size))
+                if run is None or run.length >= RUN_BYTES:
+                    run = Unit(pos, 0, log_time, log_time, False, {}, {})
+                    units.append(run)
+                run.length = pos + 9 + length - run.offset
+                run.start_ns = min(run.start_ns, log_time)
+                run.end_ns = max(run.end_ns, log_time)
+                run.channel_counts[channel_id] = run.channel_counts.get(channel_id, 0) + 1
+            elif op in (OP_DATA_END, OP_FOOTER):
+                break
+        except Exception as exc:
+            stop(f"unreadable record (opcode 0x{op:02x}: {type(exc).__name__})")
+            break
+        if op not in (OP_CHUNK, OP_MESSAGE_INDEX):
+            last_chunk = None      # message indexes follow their chunk directly
+        pos += 9 + length
+
+    units.sort(key=lambda u: (u.start_ns, u.offset))
+    return McapIndex(schemas, channels, units, metadata, None,
+                     min((u.start_ns for u in units), default=None),
+                     max((u.end_ns for u in units), default=None), damage, False)
+
+
+def _decompress(compression: str, payload: bytes, usize: int) -> bytes:
+    if compression == "":
+        return payload
+    if compression == "zstd":
+        import zstandard
+
+        return zstandard.ZstdDecompressor().decompress(payload, max_output_size=usize)
+    if compression == "lz4":
+        import lz4.frame
+
+        return lz4.frame.decompress(payload)
+    raise UnitError(f"unsupported chunk compression {compression!r}")
+
+
+def unit_records(f: IO[bytes], unit: Unit, validate_crc: bool = True) -> memoryview:
+    """The records inside a unit (decompressed, CRC-checked); raises UnitError."""
+    raw = _read_exact(f, unit.offset, unit.length)
+    if not unit.is_chunk:
+        return memoryview(raw)
+    op, length = _REC.unpack_from(raw, 0)
+    if op != OP_CHUNK or length != unit.length - 9:
+        raise UnitError("chunk index points at something that is not this chunk")
+    try:
+        _, _, usize, crc, compression, rlen = _chunk_head(raw[9:])
+    except Exception as exc:
+        raise UnitError(f"unreadable chunk header ({type(exc).__name__})") from None
+    head = 9 + 32 + len(compression.encode()) + 8
+    if head + rlen > len(raw):
+        raise UnitError("chunk records run past the chunk's end")
+    try:
+        data = _decompress(compression, raw[head:head + rlen], usize)
+    except UnitError:
+        raise
+    except Exception as exc:
+        raise UnitError(f"chunk does not decompress ({type(exc).__name__}: {exc})") from None
+    if len(data) != usize:
+        raise UnitError(f"chunk decompresses to {len(data)} bytes, header says {usize}")
+    if validate_crc and crc != 0 and zlib.crc32(data) != crc:
+        raise UnitError("chunk CRC mismatch")
+    return memoryview(data)
+
+
+def parse_records(data: memoryview, wanted: Callable[[int], bool] | None, start_ns: int | None,
+                  end_ns: int | None, on_channel: Callable[[Channel], None] | None = None,
+                  on_schema: Callable[[Schema], None] | None = None,
+                  ) -> list[tuple[int, int, int, memoryview]]:
+    """Messages of a unit's records as (log_time, position, channel id, payload); filters by
+    channel and by log time (inclusive bounds). Raises UnitError on a malformed record."""
+    out = []
+    pos, n = 0, len(data)
+    lo = -1 if start_ns is None else start_ns
+    hi = 1 << 64 if end_ns is None else end_ns
+    unpack_rec, unpack_msg = _REC.unpack_from, _MSG.unpack_from
+    while pos < n:
+        if pos + 9 > n:
+            raise UnitError(f"record header cut off at byte {pos} of the chunk")
+        op, length = unpack_rec(data, pos)
+        body = pos + 9
+        end = body + length
+        if end > n:
+            raise UnitError(f"record at byte {pos} of the chunk runs past its end")
+        if op == OP_MESSAGE:
+            if length < _MSG.size:
+                raise UnitError(f"message record at byte {pos} of the chunk is too short")
+            channel_id, _, log_time, _ = unpack_msg(data, body)
+            if (wanted is None or wanted(channel_id)) and lo <= log_time <= hi:
+                out.append((log_time, pos, channel_id, data[body + _MSG.size:end]))
+        elif op == OP_CHANNEL and on_channel is not None:
+            on_channel(Channel.read(ReadDataStream(io.BytesIO(bytes(data[body:end])))))
+        elif op == OP_SCHEMA and on_schema is not None:
+            on_schema(Schema.read(ReadDataStream(io.BytesIO(bytes(data[body:end])))))
+        pos = end
+    return out
+
+
+def message_index_counts(f: IO[bytes], unit: Unit) -> dict[int, int] | None:
+    """Messages per channel in a chunk, from its message-index records (None if the chunk
+    has none or they are unreadable)."""
+    if unit.channel_counts is not None:
+        return dict(unit.channel_counts)
+    if not unit.message_index_offsets:
+        return None
+    counts = {}
+    try:
+        for channel_id, offset in unit.message_index_offsets.items():
+            head = _read_exact(f, offset, 9 + 6)
+            op, length = _REC.unpack_from(head, 0)
+            cid, nbytes = struct.unpack_from("<HI", head, 9)
+            if op != OP_MESSAGE_INDEX or cid != channel_id or nbytes % 16 or nbytes + 6 > length:
+                return None
+            counts[channel_id] = nbytes // 16
+    except Exception:
+        return None
+    return counts
+
+
+def unit_may_hold(unit: Unit, channel_ids: set[int] | None, start_ns: int | None,
+                  end_ns: int | None) -> bool:
+    if start_ns is not None and unit.end_ns < start_ns:
+        return False
+    if end_ns is not None and unit.start_ns > end_ns:
+        return False
+    if channel_ids is None:
+        return True
+    known = unit.channel_counts if unit.channel_counts is not None else unit.message_index_offsets
+    if not known:
+        return True          # no index: membership unknown until loaded
+    return any(c in channel_ids for c in known)
+
+
+def iter_messages(f: IO[bytes], units: Iterable[Unit], channel_ids: set[int] | None,
+                  start_ns: int | None, end_ns: int | None,
+                  on_damage: Callable[[Unit, str], None], validate_crc: bool = True,
+                  ) -> Iterator[tuple[int, int, memoryview]]:
+    """(log_time, channel id, payload) in log-time order (ties: file position) over the
+    given units (sorted by (start_ns, offset)); a unit that fails goes to ``on_damage``."""
+    todo = [u for u in units if unit_may_hold(u, channel_ids, start_ns, end_ns)]
+    wanted = None if channel_ids is None else channel_ids.__contains__
+    # heap items: (log time, unit offset, position in unit, channel id, payload)
+    heap: list[tuple[int, int, int, int, memoryview]] = []
+    for i, unit in enumerate(todo):
+        nxt = todo[i + 1] if i + 1 < len(todo) else None
+        # everything not loaded yet sorts at or after (unit.start_ns, unit.offset)
+        while heap and (heap[0][0], heap[0][1]) < (unit.start_ns, unit.offset):
+            item = heapq.heappop(heap)
+            yield item[0], item[3], item[4]
+        try:
+            data = unit_records(f, unit, validate_crc)
+            msgs = parse_records(data, wanted, start_ns, end_ns)
+        except UnitError as exc:
+            on_damage(unit, str(exc))
+            continue
+        except Exception as exc:   # a library error we did not foresee: still one chunk
+            on_damage(unit, f"{type(exc).__name__}: {exc}")
+            continue
+        if not msgs:
+            continue
+        in_order = all(msgs[k][0] <= msgs[k + 1][0] for k in range(len(msgs) - 1))
+        if not heap and in_order and (nxt is None or (msgs[-1][0], unit.offset) < (nxt.start_ns, nxt.offset)):
+            for t, _, cid, payload in msgs:      # common case: no overlap, no heap
+                yield t, cid, payload
+            continue
+        for t, pos, cid, payload in msgs:
+            heapq.heappush(heap, (t, unit.offset, pos, cid, payload))
+    while heap:
+        item = heapq.heappop(heap)
+        yield item[0], item[3], item[4]
