@@ -56,6 +56,6 @@ def read(log, cfg) -> dict:
     if present.get("camera_info"):
         out["camera_info"] = roles.read_camera_info(log, topics["camera_info"])
     if "valves" in out:
-        out["recorded_intervals"] = valve_intervals(out["valves"], cfg["_n_nozzles"], int(log.end_ns))
+        out["recorded_intervals"] = valve_intervals(out["valves"], cfg["_n_nozzles"], int(log.end_ns or 0))
     out["topic_stats"] = roles.topic_stats(log, sorted(t for t in present.values() if t))
     return out
