@@ -78,8 +78,9 @@ DEFAULTS: dict[str, dict[str, Any]] = {
 
 
 def pipelines_dir() -> Path:
-    """The repository's pipelines/ folder (next to the package)."""
-    return Path(__file__).resolve().parent.parent / "pipelines"
+    """The pipelines shipped with fieldeval (the repository's pipelines/, reached through the
+    package's ``_pipelines`` link, which a wheel bundles)."""
+    return Path(__file__).resolve().parent / "_pipelines"
 
 
 @lru_cache(maxsize=1)
