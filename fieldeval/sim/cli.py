@@ -1,0 +1,67 @@
+"""``fieldeval simulate``: write a simulated log, or list the scenarios."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+from fieldeval.errors import FieldevalError
+
+
+def add_subcommands(subparsers) -> None:
+    p = subparsers.add_parser(
+        "simulate", help="write a simulated sprayer log (MCAP) with ground truth",
+        description="Simulate a field run and write its MCAP log (frames, encoders, pressure, pump, "
+                    "valve commands, ground truth). The defaults regenerate sample_logs/<scenario>.mcap bit for bit.")
+    p.add_argument("--scenario", help="scenario name (see --list)")
+    p.add_argument("--out", help="output .mcap file")
+    p.add_argument("--seed", type=int, default=None, help="random seed (default: the scenario's)")
+    p.add_argument("--length-factor", type=float, default=1.0, help="make the field this many times longer")
+    p.add_argument("--width", type=int, default=None, help="image width in pixels (intrinsics scale with it)")
+    p.add_argument("--height", type=int, default=None, help="image height in pixels")
+    p.add_argument("--fps", type=float, default=None, help="camera frame rate")
+    p.add_argument("--list", action="store_true", help="list the scenarios and exit")
+    p.set_defaults(func=run_simulate)
+
+
+def run_simulate(args: argparse.Namespace) -> int:
+    from . import SCENARIOS, simulate
+
+    if args.list:
+        width = max(len(n) for n in SCENARIOS)
+        for name in sorted(SCENARIOS):
+            print(f"{name:<{width}}  {SCENARIOS[name].description}")
+        return 0
+    if not args.scenario or not args.out:
+        raise FieldevalError("simulate needs --scenario NAME and --out FILE (or --list)")
+    start = time.perf_counter()
+    s = simulate(args.scenario, args.out, args.seed, length_factor=args.length_factor,
+                 width_px=args.width, height_px=args.height, fps=args.fps)
+    took = time.perf_counter() - start
+    print(f"{s['path']}: {s['scenario']} seed {s['seed']}, {s['duration_s']:.1f} s, {s['n_frames']} frames "
+          f"{s['width_px']}x{s['height_px']} @ {s['fps']:g} fps, {s['n_plants']} plants, "
+          f"{s['n_valve_commands']} valve commands, {s['size_bytes'] / 1e6:.2f} MB")
+    print(f"  on-board sprayed {s['n_plants_sprayed']}/{s['n_plants']} plants; generated in {took:.1f} s "
+          f"(timing only, not part of the log)")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Stand-alone entry (``python -m fieldeval.sim.cli simulate ...``) until the top-level CLI
+    lists this module."""
+    parser = argparse.ArgumentParser(prog="fieldeval")
+    add_subcommands(parser.add_subparsers(dest="command", metavar="COMMAND"))
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 1
+    try:
+        return int(args.func(args) or 0)
+    except FieldevalError as exc:
+        print(f"fieldeval {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
