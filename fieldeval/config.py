@@ -72,6 +72,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "nozzle_flow_lpm": 0.8,
         "nominal_pressure_pa": 300000.0,
         "flow_grid_hz": 50.0,
+        "droplet_speed_m_s": 8.0,
     },
     "evaluate": {"detection_iou": 0.5, "bootstrap_samples": 2000, "command_tolerance_s": 0.05},
 }

@@ -74,6 +74,47 @@ def stains_check(recorded_bands: pd.DataFrame, stains: pd.DataFrame) -> dict:
             "max_abs_edge_error_mm": float(d.max()) if len(d) else None}
 
 
+def registration_quality(plants: pd.DataFrame, odo: pd.DataFrame, gt_plants: pd.DataFrame,
+                         gt_pose: pd.DataFrame | None) -> dict:
+    """Registered plants against the surveyed ones.
+
+    A registered plant's extent is known relative to the boom at its decision frame; adding
+    the true boom position then (ground-truth pose) puts it in the field frame. Each true
+    plant is matched to the registered plants whose field-frame boxes overlap it; the
+    localization error is estimate minus truth for the best-overlapping match (mm).
+    """
+    out: dict = {"n_plants": int(len(plants)), "n_true_plants": int(len(gt_plants))}
+    if gt_pose is None or len(gt_pose) < 2 or len(plants) == 0:
+        return out
+    t = plants["trigger_stamp_ns"].to_numpy(np.float64)
+    s_t = np.interp(t, odo["t_ns"].to_numpy(np.float64), odo["s_m"].to_numpy())
+    b_t = np.interp(t, gt_pose["t_ns"].to_numpy(np.float64), gt_pose["y_m"].to_numpy())
+    est = np.column_stack([plants["x_min_m"], plants["x_max_m"], plants["s_near_m"] - s_t + b_t,
+                           plants["s_far_m"] - s_t + b_t])
+    true = gt_plants[["x_min_m", "x_max_m", "y_min_m", "y_max_m"]].to_numpy(float)
+    ix = np.clip(np.minimum(true[:, None, 1], est[None, :, 1]) - np.maximum(true[:, None, 0], est[None, :, 0]), 0, None)
+    iy = np.clip(np.minimum(true[:, None, 3], est[None, :, 3]) - np.maximum(true[:, None, 2], est[None, :, 2]), 0, None)
+    inter = ix * iy
+    area_t = (true[:, 1] - true[:, 0]) * (true[:, 3] - true[:, 2])
+    area_e = (est[:, 1] - est[:, 0]) * (est[:, 3] - est[:, 2])
+    iou = inter / (area_t[:, None] + area_e[None, :] - inter)
+    matched = iou > 0.1
+    best = iou.argmax(axis=1)
+    hit = matched.any(axis=1)
+    err = (est[best] - true)[hit] * 1000.0
+    out.update({
+        "n_true_matched": int(hit.sum()),
+        "n_true_missed": int((~hit).sum()),
+        "n_true_split": int((matched.sum(axis=1) > 1).sum()),
+        "n_extra": int((~matched.any(axis=0)).sum()),
+        "mean_iou": float(iou.max(axis=1)[hit].mean()) if hit.any() else None,
+        "localization_error_mm": {name: {"mean": float(e.mean()), "sd": float(e.std(ddof=1)) if len(e) > 1 else None,
+                                         "max_abs": float(np.abs(e).max())}
+                                  for name, e in zip(["x_min", "x_max", "y_near", "y_far"], err.T)} if hit.any() else None,
+    })
+    return out
+
+
 def data_quality(read: dict, detect: dict, register: dict) -> dict:
     frames = detect["frames"]
     skipped = frames[frames["status"] != "ok"]
@@ -89,7 +130,8 @@ def data_quality(read: dict, detect: dict, register: dict) -> dict:
 
 
 @stage(version=1, sections=("pipeline", "rig", "actuate", "evaluate"))
-def evaluate(read: dict, detect: dict, register: dict, schedule: dict, actuate: dict, footprint: dict, cfg) -> dict:
+def evaluate(read: dict, detect: dict, localize: dict, register: dict, schedule: dict, actuate: dict,
+             footprint: dict, cfg) -> dict:
     """``metrics`` (the deterministic part of metrics.json) and ``plant_deviations``."""
     p = cfg["evaluate"]
     seed = int(cfg["pipeline"]["seed"])
@@ -117,8 +159,12 @@ def evaluate(read: dict, detect: dict, register: dict, schedule: dict, actuate: 
         metrics["command_agreement"] = _unavailable("the log has no recorded valve commands (role valves)")
     if "gt_stains" in read and "recorded_bands" in footprint:
         metrics["footprint_check"] = stains_check(footprint["recorded_bands"], read["gt_stains"])
-    metrics["registration"] = {"n_plants": int(len(register["plants"])),
-                               "n_late_commands": int(schedule["commands"]["late"].sum())}
+    if "gt_plants" in read:
+        metrics["registration"] = registration_quality(register["plants"], localize["odometry"],
+                                                       read["gt_plants"], read.get("gt_pose"))
+    else:
+        metrics["registration"] = {"n_plants": int(len(register["plants"]))}
+    metrics["registration"]["n_late_commands"] = int(schedule["commands"]["late"].sum())
     metrics["data_quality"] = data_quality(read, detect, register)
     out["metrics"] = metrics
     return out

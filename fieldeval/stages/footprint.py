@@ -42,12 +42,12 @@ def boom_track(read: dict, localize: dict, nozzle_height_m: float) -> tuple[str,
     return "encoders", odo["t_ns"].to_numpy(), odo["s_m"].to_numpy(float), np.full(len(odo), nozzle_height_m)
 
 
-@stage(version=1, sections=("rig", "schedule"))
+@stage(version=1, sections=("rig", "actuate"))
 def footprint(actuate: dict, read: dict, localize: dict, cfg) -> dict:
     """Bands of the replay (``bands``) and of the recorded commands (``recorded_bands``)."""
     rig = cfg["rig"]
     source, t, y, z = boom_track(read, localize, rig["nozzle_height_m"])
-    args = (t, y, z, rig["pattern_length_m"], cfg["schedule"]["droplet_speed_m_s"])
+    args = (t, y, z, rig["pattern_length_m"], cfg["actuate"]["droplet_speed_m_s"])
     out = {"bands": bands(actuate["events"], *args), "pose_source": {"source": source}}
     if "recorded_events" in actuate:
         out["recorded_bands"] = bands(actuate["recorded_events"], *args)
