@@ -1,0 +1,159 @@
+"""Control performance indices and the pressure filter (Nasir et al. 2023, Tables 6-7, Fig 13).
+
+- ``error_indices``: ISE = int e^2 dt, IAE = int |e| dt, ITSE = int t e^2 dt, ITAE = int t |e| dt
+  (trapezoidal rule; t counted from the first sample). The paper's ITAE column is labelled "IATE".
+- ``step_metrics``: rise time (first crossings of 10 % and 90 % of the step), settling time
+  (after which the response stays within 2 % of the step size around the final value),
+  % overshoot, with the conventions of python-control's ``step_info`` but crossing times
+  interpolated between samples and a non-zero initial value allowed.
+- ``lowpass``: Butterworth low-pass (zero-phase by default) of the measured pressure;
+  ``snr_db``: 10 log10 of the filtered signal's power over the residual's power.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..errors import FieldevalError
+
+
+def _trapz(y: np.ndarray, t: np.ndarray) -> float:
+    return float(np.sum(0.5 * (y[1:] + y[:-1]) * np.diff(t))) if y.size > 1 else 0.0
+
+
+def error_indices(t_s, e) -> dict:
+    """ISE, IAE, ITSE, ITAE of the error ``e`` sampled at ``t_s`` (t measured from t_s[0])."""
+    t = np.asarray(t_s, float)
+    e = np.asarray(e, float)
+    if t.shape != e.shape or t.ndim != 1:
+        raise FieldevalError(f"indices: t and e must be 1-D of equal length, got {t.shape} and {e.shape}")
+    if t.size and np.any(np.diff(t) < 0):
+        raise FieldevalError("indices: times must be non-decreasing")
+    tr = t - t[0] if t.size else t
+    e2, ea = e * e, np.abs(e)
+    return {"ISE": _trapz(e2, t), "IAE": _trapz(ea, t), "ITSE": _trapz(tr * e2, t), "ITAE": _trapz(tr * ea, t)}
+
+
+def _first_crossing(t, y, level, sign) -> float:
+    """Interpolated time of the first sample with sign*(y - level) >= 0 (NaN if none)."""
+    hit = np.flatnonzero(sign * (y - level) >= 0)
+    if hit.size == 0:
+        return math.nan
+    j = int(hit[0])
+    if j == 0:
+        return float(t[0])
+    y0, y1 = y[j - 1], y[j]
+    return float(t[j - 1] + (level - y0) / (y1 - y0) * (t[j] - t[j - 1])) if y1 != y0 else float(t[j])
+
+
+def settle_time(t_s, dev, band: float, hold_s: float | None = None) -> float:
+    """When |dev| enters the band for good, from t_s[0], interpolated between samples.
+
+    hold_s None: after the last sample outside the band (python-control's definition; NaN if
+    the last sample is outside). hold_s given: the first entry after which |dev| stays inside
+    for hold_s (or to the end of the record if that is shorter), so that a later noise spike
+    does not count; NaN if there is none.
+    """
+    t = np.asarray(t_s, float)
+    a = np.abs(np.asarray(dev, float)) - band              # >= 0: outside
+    outside = a >= 0
+    if not outside.any():
+        return 0.0
+    if hold_s is None:
+        if outside[-1]:
+            return math.nan
+        starts = [int(np.flatnonzero(outside)[-1]) + 1]
+    else:
+        starts = (np.flatnonzero(outside[:-1] & ~outside[1:]) + 1).tolist()
+        if not outside[0]:
+            starts.insert(0, 0)
+    for j in starts:
+        if hold_s is not None:
+            k = int(np.searchsorted(t, t[j] + hold_s, side="right"))
+            if outside[j:k].any():
+                continue
+        if j == 0:
+            return 0.0
+        d0, d1 = a[j - 1], a[j]
+        tj = t[j - 1] + d0 / (d0 - d1) * (t[j] - t[j - 1]) if d0 != d1 else t[j]
+        return float(tj - t[0])
+    return math.nan
+
+
+def step_metrics(t_s, y, y_final: float | None = None, y_initial: float | None = None,
+                 rise_limits: tuple[float, float] = (0.1, 0.9), settling_band: float = 0.02,
+                 hold_s: float | None = None) -> dict:
+    """Rise time, settling time, % overshoot (and peak) of a step response.
+
+    y_final defaults to the last sample, y_initial to the first. Times are from t_s[0] (the
+    step instant). Settling: when |y - y_final| < band * |y_final - y_initial| for good
+    (``settle_time``; hold_s None = python-control's definition). Overshoot in % of the
+    step size, 0 when the response never passes y_final.
+    """
+    t = np.asarray(t_s, float)
+    y = np.asarray(y, float)
+    if t.shape != y.shape or t.size < 2:
+        raise FieldevalError(f"step metrics: need >= 2 samples of t and y of equal length, got {t.shape}, {y.shape}")
+    yi = float(y[0]) if y_initial is None else float(y_initial)
+    yf = float(y[-1]) if y_final is None else float(y_final)
+    dy = yf - yi
+    nan = math.nan
+    if dy == 0 or not math.isfinite(dy):
+        return {"rise_time_s": nan, "settling_time_s": nan, "overshoot_pct": nan, "peak": nan, "peak_time_s": nan}
+    sgn = 1.0 if dy > 0 else -1.0
+    t_lo = _first_crossing(t, y, yi + rise_limits[0] * dy, sgn)
+    t_hi = _first_crossing(t, y, yi + rise_limits[1] * dy, sgn)
+    t_set = settle_time(t, y - yf, settling_band * abs(dy), hold_s)
+    k = int(np.argmax(sgn * y))
+    peak = float(y[k])
+    over = max(0.0, sgn * (peak - yf)) / abs(dy) * 100.0
+    return {"rise_time_s": t_hi - t_lo, "settling_time_s": t_set, "overshoot_pct": over,
+            "peak": peak, "peak_time_s": float(t[k] - t[0])}
+
+
+def lowpass(x, fs_hz: float, cutoff_hz: float, order: int = 2, zero_phase: bool = True,
+            padtype: str = "odd") -> np.ndarray:
+    """Butterworth low-pass of ``x`` sampled at ``fs_hz``; zero-phase (forward-backward) by default.
+
+    padtype (zero-phase): how the record is extended at its ends, ``odd`` (keeps slopes,
+    scipy's default) or ``even`` (mirror: does not amplify the noise of the end samples,
+    better where the signal is flat at the ends), over about three filter time constants.
+    """
+    from scipy.signal import butter, sosfilt, sosfilt_zi, sosfiltfilt
+
+    x = np.asarray(x, float)
+    if not (0 < cutoff_hz < fs_hz / 2):
+        raise FieldevalError(f"low-pass: cutoff {cutoff_hz} Hz must lie in (0, {fs_hz / 2:g}) Hz "
+                             f"(half the {fs_hz:g} Hz sample rate)")
+    sos = butter(order, cutoff_hz, btype="low", fs=fs_hz, output="sos")
+    if x.size == 0:
+        return x.copy()
+    if zero_phase:
+        if padtype not in ("odd", "even"):
+            raise FieldevalError(f"low-pass: padtype must be 'odd' or 'even', got {padtype!r}")
+        padlen = min(max(3 * (2 * len(sos) + 1), int(3 * fs_hz / (2 * math.pi * cutoff_hz))), x.size - 1)
+        return sosfiltfilt(sos, x, padlen=padlen, padtype=padtype)
+    zi = sosfilt_zi(sos) * x[0]
+    return sosfilt(sos, x, zi=zi)[0]
+
+
+def snr_db(raw, filtered, include_mean: bool = False) -> float:
+    """SNR of a filtered measurement: 10 log10(power(filtered) / power(raw - filtered)).
+
+    ``include_mean=False`` (default) uses the filtered signal's variation about its mean as the
+    signal (the operating pressure itself carries no information about the response);
+    ``include_mean=True`` counts the mean too (MATLAB's ``snr(x, y)`` convention).
+    """
+    r = np.asarray(raw, float)
+    f = np.asarray(filtered, float)
+    if r.shape != f.shape or r.size < 2:
+        raise FieldevalError(f"SNR: raw and filtered must have equal length >= 2, got {r.shape}, {f.shape}")
+    noise = float(np.mean((r - f) ** 2))
+    sig = float(np.mean(f ** 2)) if include_mean else float(np.var(f))
+    if noise == 0:
+        return math.inf
+    if sig == 0:
+        return -math.inf
+    return 10.0 * math.log10(sig / noise)

@@ -1,0 +1,274 @@
+"""Replay of the boom pressure from a log: (a) evaluate the recorded pressure trace, (b)
+re-simulate the boom under the recorded valve sequence with either controller, and the
+``control`` section of metrics.json; sprayed volume from the hydraulics.
+
+Tables (pandas): pressure ``[t_ns, pressure_pa]`` (the sensor, >= 100 Hz), valves
+``[t_ns, open_0 .. open_{N-1}]`` (one row per command, booleans, as on ``/valves/command``).
+
+Evaluation (Nasir et al. 2023, Tables 6-7, Fig 12-13): the pressure is resampled to a uniform
+grid at its median rate and low-pass filtered (zero-phase Butterworth) *separately between
+valve events* so that the filter does not smear a switching transient into the time before
+it; SNR = filtered against residual. Indices use the error e = P_ref - P_filtered in psi and
+time in s (Table 6 prints much larger numbers with unstated units; see experiments.py).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pandas as pd
+
+from ..errors import FieldevalError
+from .control import CONTROLLERS, make_controller
+from .indices import error_indices, lowpass, settle_time, snr_db, step_metrics
+from .plant import NS, PA_PER_PSI, BoomParams, open_count, valve_columns, valve_opening
+from .simulate import simulate
+
+#: Evaluation filter: zero-phase first-order Butterworth (its step response does not ring,
+#: so it adds no overshoot of its own) at 10 Hz.
+EVAL_CUTOFF_HZ = 10.0
+EVAL_ORDER = 1
+SETTLING_BAND = 0.02
+#: Settled = inside the band for at least this long (a later noise spike does not un-settle).
+SETTLING_HOLD_S = 0.2
+#: A trace that starts below this fraction of P_ref begins with a start-up step (Table 7).
+STARTUP_FRACTION = 0.5
+
+
+def _pressure_grid(pressure: pd.DataFrame, what: str = "pressure") -> tuple[np.ndarray, np.ndarray, float]:
+    if pressure is None or len(pressure) == 0:
+        raise FieldevalError(f"{what}: no pressure samples (the log has no pressure topic, e.g. /boom/pressure)")
+    missing = [c for c in ("t_ns", "pressure_pa") if c not in pressure.columns]
+    if missing:
+        raise FieldevalError(f"{what}: the pressure table lacks columns {missing} (has {list(pressure.columns)})")
+    df = pressure.sort_values("t_ns", kind="stable")
+    t = df["t_ns"].to_numpy(np.int64)
+    p = df["pressure_pa"].to_numpy(float)
+    keep = np.concatenate([[True], np.diff(t) > 0])
+    t, p = t[keep], p[keep]
+    if t.size < 10:
+        raise FieldevalError(f"{what}: only {t.size} distinct pressure samples; need at least 10")
+    if not np.all(np.isfinite(p)):
+        raise FieldevalError(f"{what}: pressure has non-finite values (first at t_ns={int(t[~np.isfinite(p)][0])})")
+    dt_ns = int(np.median(np.diff(t)))
+    fs = NS / dt_ns
+    grid = np.arange(t[0], t[-1] + 1, dt_ns, dtype=np.int64)
+    return grid, np.interp(grid.astype(float), t.astype(float), p), fs
+
+
+def valve_events(valves: pd.DataFrame | None) -> list[dict]:
+    """Times at which the commanded valve state changes: t_ns, n_open_before, n_open_after, opened, closed."""
+    if valves is None or len(valves) == 0:
+        return []
+    cols = valve_columns(valves)
+    v = valves.sort_values("t_ns", kind="stable")
+    st = v[cols].to_numpy(bool)
+    t = v["t_ns"].to_numpy(np.int64)
+    out = []
+    for j in range(1, len(v)):
+        if np.any(st[j] != st[j - 1]):
+            out.append({"t_ns": int(t[j]), "n_open_before": int(st[j - 1].sum()), "n_open_after": int(st[j].sum()),
+                        "opened": [int(i) for i in np.flatnonzero(st[j] & ~st[j - 1])],
+                        "closed": [int(i) for i in np.flatnonzero(~st[j] & st[j - 1])]})
+    return out
+
+
+def _segment_filter(p: np.ndarray, bounds: list[int], fs: float, cutoff_hz: float, order: int) -> np.ndarray:
+    out = np.empty_like(p)
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        seg = p[a:b]
+        # mirrored ends: a valve event's effect starts after the valve latency, so the pressure
+        # is flat at the segment ends, and mirroring does not amplify the end samples' noise
+        out[a:b] = lowpass(seg, fs, cutoff_hz, order=order, padtype="even") if seg.size >= 8 else seg
+    return out
+
+
+def evaluate_pressure(pressure: pd.DataFrame, valves: pd.DataFrame | None, p_ref_pa: float, *,
+                      cutoff_hz: float = EVAL_CUTOFF_HZ, order: int = EVAL_ORDER,
+                      settling_band: float = SETTLING_BAND, settling_hold_s: float = SETTLING_HOLD_S) -> dict:
+    """Indices of a pressure trace against the reference ``p_ref_pa``, overall and per valve event.
+
+    overall: ISE, IAE, ITSE, ITAE (e in psi, t in s from the first sample) and, when the trace
+    starts below half the reference (a start-up, as in Nasir Fig 12), rise time, settling time
+    and % overshoot of that step up to the first valve event (Table 7).
+    events: per valve-state change, the indices over the time to the next event (t from the
+    event), the peak deviation (psi and % of P_ref) and the recovery time into the +-2 % band.
+    Settling and recovery: the first entry into the band that holds for ``settling_hold_s``.
+    Also the filtered-pressure SNR in dB (signal = variation of the filtered pressure; and
+    with its mean, ``snr_db_with_mean``).
+    """
+    if not p_ref_pa > 0:
+        raise FieldevalError(f"evaluate pressure: reference pressure must be positive, got {p_ref_pa} Pa")
+    grid, p, fs = _pressure_grid(pressure, "evaluate pressure")
+    if not (0 < cutoff_hz < fs / 2):
+        raise FieldevalError(f"evaluate pressure: filter cutoff {cutoff_hz} Hz needs a pressure rate above "
+                             f"{2 * cutoff_hz:g} Hz; the log's pressure is sampled at {fs:.1f} Hz")
+    events = [e for e in valve_events(valves) if grid[0] < e["t_ns"] <= grid[-1]]
+    bounds = [0] + [int(np.searchsorted(grid, e["t_ns"], side="left")) for e in events] + [grid.size]
+    bounds = sorted(set(bounds))
+    pf = _segment_filter(p, bounds, fs, cutoff_hz, order)
+    t_s = (grid - grid[0]) / NS
+    e_psi = (p_ref_pa - pf) / PA_PER_PSI
+    overall = error_indices(t_s, e_psi)
+    overall.update({"rise_time_s": math.nan, "settling_time_s": math.nan, "overshoot_pct": math.nan,
+                    "startup": False})
+    if pf[0] < STARTUP_FRACTION * p_ref_pa:
+        end = bounds[1] if len(bounds) > 2 else grid.size
+        sm = step_metrics(t_s[:end], pf[:end] / PA_PER_PSI, y_final=p_ref_pa / PA_PER_PSI,
+                          y_initial=float(pf[0]) / PA_PER_PSI, settling_band=settling_band,
+                          hold_s=settling_hold_s)
+        overall.update({"rise_time_s": sm["rise_time_s"], "settling_time_s": sm["settling_time_s"],
+                        "overshoot_pct": sm["overshoot_pct"], "startup": True})
+    ev_out = []
+    for k, ev in enumerate(events):
+        a = int(np.searchsorted(grid, ev["t_ns"], side="left"))
+        b = int(np.searchsorted(grid, events[k + 1]["t_ns"], side="left")) if k + 1 < len(events) else grid.size
+        if b - a < 2:
+            continue
+        ts = t_s[a:b] - t_s[a]
+        dev = pf[a:b] - p_ref_pa
+        j = int(np.argmax(np.abs(dev)))
+        row = dict(ev)
+        row.update(error_indices(ts, e_psi[a:b]))
+        row.update({"duration_s": float(ts[-1]), "peak_deviation_psi": float(dev[j] / PA_PER_PSI),
+                    "peak_deviation_pct": float(100 * dev[j] / p_ref_pa), "peak_time_s": float(ts[j]),
+                    "recovery_time_s": settle_time(ts, dev, settling_band * p_ref_pa, settling_hold_s)})
+        ev_out.append(row)
+    return {
+        "p_ref_pa": float(p_ref_pa), "p_ref_psi": float(p_ref_pa / PA_PER_PSI),
+        "units": {"error": "psi", "time": "s"},
+        "sample_rate_hz": float(fs), "duration_s": float(t_s[-1]),
+        "filter": {"type": "butterworth", "order": int(order), "cutoff_hz": float(cutoff_hz), "zero_phase": True,
+                   "segments": "between valve events", "padding": "even"},
+        "snr_db": snr_db(p, pf), "snr_db_with_mean": snr_db(p, pf, include_mean=True),
+        "mean_pressure_psi": float(np.mean(pf) / PA_PER_PSI),
+        "overall": overall, "events": ev_out,
+    }
+
+
+def resimulate(valves: pd.DataFrame, controller: str, p_ref_pa: float, params: BoomParams | None = None,
+               dt_s: float = 0.001, *, t_start_ns: int | None = None, t_end_ns: int | None = None,
+               initial: str = "steady", seed: int = 0, noise: bool = True, **controller_kw) -> pd.DataFrame:
+    """The boom re-simulated under the recorded valve sequence with ``controller``
+    (``cascaded`` = Eq 10, ``df_cascaded`` = Eq 11).
+
+    Time span: ``t_start_ns`` (default: the first valve command) to ``t_end_ns`` (default: 2 s
+    after the last). ``initial``: ``steady`` (the boom at P_ref with the first valve state)
+    or ``rest``. ``controller_kw``: ``make_controller`` options (gains, rate_hz, ...).
+    Columns: t_ns, pressure_pa (the true boom pressure), pressure_meas_pa (the simulated
+    sensor), pwm, flow_lpm_0 .. flow_lpm_{N-1}.
+    """
+    params = params or BoomParams()
+    if valves is None or len(valves) == 0:
+        raise FieldevalError("resimulate: the valve table is empty (no /valves/command messages)")
+    cols = valve_columns(valves)
+    if len(cols) != params.n_nozzles:
+        raise FieldevalError(f"resimulate: the valve commands have {len(cols)} nozzles but the boom model has "
+                             f"{params.n_nozzles}; pass params=plant.params_for_rig(...) for this boom")
+    cfg = make_controller(controller, params, p_ref_pa, **controller_kw)
+    t0 = int(valves["t_ns"].min()) if t_start_ns is None else int(t_start_ns)
+    t1 = int(valves["t_ns"].max()) + 2 * NS if t_end_ns is None else int(t_end_ns)
+    if t1 <= t0:
+        raise FieldevalError(f"resimulate: end {t1} ns is not after start {t0} ns")
+    dt_ns = int(round(dt_s * NS))
+    grid = np.arange(t0, t1, dt_ns, dtype=np.int64)
+    v = valves.sort_values("t_ns", kind="stable")
+    if initial == "steady":
+        # a steady start: the valves have been in their first commanded state for a long time
+        first = v.iloc[:1].assign(t_ns=min(int(v["t_ns"].iloc[0]), t0) - 10 * NS)
+        v = pd.concat([first, v], ignore_index=True)
+    a = valve_opening(grid, v, params)
+    sim = simulate(a, params, dt_s, controller=cfg, n_open=open_count(grid, v), initial=initial,
+                   t0_ns=t0, seed=seed, noise=noise)
+    out = {"t_ns": sim["t_ns"], "pressure_pa": sim["pressure_pa"], "pressure_meas_pa": sim["pressure_meas_pa"],
+           "pwm": sim["pwm"]}
+    for i in range(params.n_nozzles):
+        out[f"flow_lpm_{i}"] = sim["flow_lpm"][:, i]
+    return pd.DataFrame(out)
+
+
+def _summary(ev: dict) -> dict:
+    return {k: ev[k] for k in ("snr_db", "snr_db_with_mean", "mean_pressure_psi", "overall", "events")}
+
+
+def control_metrics(pressure: pd.DataFrame | None, valves: pd.DataFrame | None, p_ref_pa: float,
+                    params: BoomParams | None = None, controllers: tuple[str, ...] = CONTROLLERS,
+                    seed: int = 0, **controller_kw) -> dict:
+    """The ``control`` section of metrics.json.
+
+    recorded: ``evaluate_pressure`` of the log's pressure; resimulated: for each controller,
+    the same evaluation of the boom re-simulated (sensor output) under the log's valve
+    commands. A part that lacks its inputs is ``{"available": false, "reason": ...}``.
+    """
+    out: dict = {"p_ref_pa": float(p_ref_pa), "p_ref_psi": float(p_ref_pa / PA_PER_PSI)}
+    if pressure is None or len(pressure) == 0:
+        out["recorded"] = {"available": False, "reason": "the log has no boom pressure messages"}
+    else:
+        try:
+            out["recorded"] = {"available": True, **evaluate_pressure(pressure, valves, p_ref_pa)}
+        except FieldevalError as exc:
+            out["recorded"] = {"available": False, "reason": str(exc)}
+    if valves is None or len(valves) == 0:
+        out["resimulated"] = {"available": False, "reason": "the log has no valve commands"}
+        return out
+    res: dict = {"available": True}
+    for name in controllers:
+        try:
+            sim = resimulate(valves, name, p_ref_pa, params, seed=seed, **controller_kw)
+            ev = evaluate_pressure(sim[["t_ns"]].assign(pressure_pa=sim["pressure_meas_pa"]), valves, p_ref_pa)
+            res[name] = {**_summary(ev), "volume_l": float(nozzle_volumes_l(sim).sum())}
+        except FieldevalError as exc:
+            res[name] = {"available": False, "reason": str(exc)}
+    out["resimulated"] = res
+    return out
+
+
+def nozzle_volumes_l(sim: pd.DataFrame, t_start_ns: int | None = None, t_end_ns: int | None = None) -> np.ndarray:
+    """Volume (l) through each nozzle of a ``resimulate`` table: its flow integrated over time."""
+    cols = sorted((c for c in sim.columns if isinstance(c, str) and c.startswith("flow_lpm_")),
+                  key=lambda c: int(c[9:]))
+    if not cols:
+        raise FieldevalError("nozzle volumes: the table has no flow_lpm_<i> columns")
+    t = sim["t_ns"].to_numpy(np.int64)
+    m = np.ones(t.size, bool)
+    if t_start_ns is not None:
+        m &= t >= t_start_ns
+    if t_end_ns is not None:
+        m &= t <= t_end_ns
+    ts = t[m] / NS
+    q = sim.loc[m, cols].to_numpy(float) / 60.0          # l/s
+    if ts.size < 2:
+        return np.zeros(len(cols))
+    return np.sum(0.5 * (q[1:] + q[:-1]) * np.diff(ts)[:, None], axis=0)
+
+
+def broadcast_valves(valves: pd.DataFrame, t_start_ns: int, t_end_ns: int) -> pd.DataFrame:
+    """Broadcast (uniform) spraying over the same stretch: every nozzle open from start to end."""
+    cols = valve_columns(valves)
+    return pd.DataFrame({"t_ns": [int(t_start_ns), int(t_end_ns)], **{c: [True, False] for c in cols}})
+
+
+def sprayed_volume_l(valves: pd.DataFrame, p_ref_pa: float, params: BoomParams | None = None,
+                     controller: str = "df_cascaded", t_start_ns: int | None = None,
+                     t_end_ns: int | None = None, seed: int = 0, **controller_kw) -> dict:
+    """Chemical volume of the valve sequence from the hydraulics: each open nozzle's flow at the
+    simulated boom pressure (so pressure dips and surges when valves switch count), against
+    broadcast spraying (all nozzles open over the same stretch, same controller).
+
+    Returns per_nozzle_l, target_l, broadcast_l, saving (1 - target / broadcast).
+    """
+    params = params or BoomParams()
+    if valves is None or len(valves) == 0:
+        raise FieldevalError("sprayed volume: the valve table is empty")
+    t0 = int(valves["t_ns"].min()) if t_start_ns is None else int(t_start_ns)
+    t1 = int(valves["t_ns"].max()) + NS if t_end_ns is None else int(t_end_ns)
+    # the boom starts pressurised with all valves closed: the pump idles at P_ref
+    kw = dict(t_start_ns=t0, t_end_ns=t1, seed=seed, **controller_kw)
+    sim = resimulate(valves, controller, p_ref_pa, params, **kw)
+    per = nozzle_volumes_l(sim)
+    bsim = resimulate(broadcast_valves(valves, t0, t1), controller, p_ref_pa, params, **kw)
+    broad = float(nozzle_volumes_l(bsim).sum())
+    target = float(per.sum())
+    return {"per_nozzle_l": per.tolist(), "target_l": target, "broadcast_l": broad,
+            "saving": 1.0 - target / broad if broad > 0 else math.nan}
