@@ -73,7 +73,9 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "nominal_pressure_pa": 300000.0,
         "flow_grid_hz": 50.0,
         "droplet_speed_m_s": 8.0,
+        "volume_model": "hydraulics",
     },
+    "control": {"enabled": True, "controllers": ["cascaded", "df_cascaded"], "volume_controller": "df_cascaded"},
     "evaluate": {"detection_iou": 0.5, "bootstrap_samples": 2000, "command_tolerance_s": 0.05},
 }
 

@@ -62,6 +62,7 @@ valve_close_s = 0.020
 command_latency_s = 0.005
 nozzle_flow_lpm = 1.0
 nominal_pressure_pa = 200000.0
+volume_model = "orifice"
 """
 
 

@@ -140,14 +140,20 @@ def deposition_sweep(out_dir: Path, tables: dict[str, list[dict]]) -> list[Path]
 
 
 def nasir2023(out_dir: Path, logs: list[str] | None, runs_dir: Path, progress: bool) -> list[Path]:
+    """The tobacco log's run summary, and Tables 4, 6, 7 and Fig 12 from the boom hydraulics
+    under the cascaded controller with and without the feed-forward (Eq 8-11)."""
+    from ..hydraulics import experiments
+
     runs = _run_all(_logs_for("nasir2023", logs), runs_dir, progress)
     metrics = {name: m for name, (m, _) in runs.items()}
     tables = {"summary": _summary_rows("nasir2023", metrics)}
     written = list(write_table(tables["summary"], SUMMARY_COLUMNS, out_dir, "summary",
                                caption="Targeted spraying of the tobacco log: correct spray, saving, detection.",
                                float_digits={"*": 3}).values())
+    written += experiments.write_tables(out_dir)  # tables 4, 6, 7, fig 12 (and a tables.json we replace)
+    tables.update(experiments.tables())
     written.append(write_tables_json(tables, out_dir / "tables.json"))
-    return written
+    return sorted(set(written))
 
 
 PAPERS: dict[str, Callable[..., list[Path]]] = {"zhou2021": zhou2021, "nasir2023": nasir2023}

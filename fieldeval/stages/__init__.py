@@ -10,6 +10,7 @@ from .register import register
 from .schedule import schedule
 from .actuate import actuate
 from .footprint import footprint
+from .control import control
 from .evaluate import evaluate
 
-STAGES = [read, detect, localize, register, schedule, actuate, footprint, evaluate]
+STAGES = [read, detect, localize, register, schedule, actuate, footprint, control, evaluate]

@@ -131,7 +131,7 @@ def data_quality(read: dict, detect: dict, register: dict) -> dict:
 
 @stage(version=1, sections=("pipeline", "rig", "actuate", "evaluate"))
 def evaluate(read: dict, detect: dict, localize: dict, register: dict, schedule: dict, actuate: dict,
-             footprint: dict, cfg) -> dict:
+             footprint: dict, control: dict, cfg) -> dict:
     """``metrics`` (the deterministic part of metrics.json) and ``plant_deviations``."""
     p = cfg["evaluate"]
     seed = int(cfg["pipeline"]["seed"])
@@ -151,6 +151,14 @@ def evaluate(read: dict, detect: dict, localize: dict, register: dict, schedule:
         metrics["spray_deviation"] = _unavailable(reason)
         metrics["correct_spray"] = _unavailable(reason)
     metrics["chemical"] = chemical(actuate, read, cfg["actuate"], cfg["_n_nozzles"])
+    hydraulic = control["metrics"].get("replayed_volume")
+    if cfg["actuate"]["volume_model"] == "hydraulics" and hydraulic and metrics["chemical"].get("available", True):
+        orifice = metrics["chemical"]
+        metrics["chemical"] = {**stats.chemical_saving(hydraulic["target_l"], hydraulic["broadcast_l"]),
+                               "model": f"hydraulics ({hydraulic['controller']})", "orifice": orifice}
+    else:
+        metrics["chemical"]["model"] = "orifice at the recorded pressure"
+    metrics["control"] = control["metrics"]
     metrics["detection"] = detection_quality(detect, read, p["detection_iou"])
     if "recorded_intervals" in read:
         metrics["command_agreement"] = agreement.command_agreement(

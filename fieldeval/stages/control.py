@@ -1,0 +1,61 @@
+"""control: boom pressure control and the chemical volume through the hydraulics.
+
+(a) The recorded pressure trace is evaluated around every valve switch (ISE, IAE, ITSE,
+ITAE, rise/settling/overshoot, filtered-pressure SNR; Nasir et al. 2023 Tables 6-7), and the
+boom is re-simulated under the recorded valve sequence with each controller (the cascade of
+Eq 8-10 and the feed-forward of Eq 11), so a user can see what another controller would
+have done. (b) The replayed valve sequence is run through the same hydraulics, so that the
+pressure dips and surges of valve switching show up in the chemical volume.
+
+The boom model is fieldeval.hydraulics (calibrated to Nasir's Table 4), scaled to the rig's
+nozzle count and nominal flow, with the valve timing of ``[actuate]``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from ..hydraulics import plant, replay
+from ..pipeline import stage
+
+
+def intervals_to_states(intervals: pd.DataFrame, n_nozzles: int) -> pd.DataFrame:
+    """Valve-state table (``t_ns, open_0 .. open_{N-1}``, one row per change) from open intervals."""
+    edges = sorted({int(t) for t in intervals["t_open_ns"]} | {int(t) for t in intervals["t_close_ns"]})
+    t = np.array(edges, dtype=np.int64)
+    table = {"t_ns": t}
+    for i in range(n_nozzles):
+        g = intervals[intervals["nozzle"] == i]
+        state = np.zeros(len(t), bool)
+        for o, c in zip(g["t_open_ns"], g["t_close_ns"]):
+            state |= (t >= o) & (t < c)
+        table[f"open_{i}"] = state
+    return pd.DataFrame(table)
+
+
+def boom_params(cfg: dict) -> plant.BoomParams:
+    act = cfg["actuate"]
+    return plant.params_for_rig(cfg["_n_nozzles"], act["nozzle_flow_lpm"], act["nominal_pressure_pa"]).with_(
+        valve_latency_s=act["command_latency_s"], valve_open_s=act["valve_open_s"],
+        valve_close_s=act["valve_close_s"])
+
+
+@stage(version=1, sections=("pipeline", "rig", "actuate", "control"))
+def control(read: dict, schedule: dict, cfg) -> dict:
+    """``metrics``: the control section of metrics.json, plus the replay's hydraulic volume."""
+    c = cfg["control"]
+    if not c["enabled"]:
+        return {"metrics": {"available": False, "reason": "[control].enabled = false"}}
+    params = boom_params(cfg)
+    p_ref = float(c.get("p_ref_pa") or cfg["actuate"]["nominal_pressure_pa"])
+    seed = int(cfg["pipeline"]["seed"])
+    metrics = replay.control_metrics(read.get("pressure"), read.get("valves"), p_ref, params,
+                                     controllers=tuple(c["controllers"]), seed=seed)
+    intervals = schedule["intervals"]
+    if len(intervals):
+        metrics["replayed_volume"] = replay.sprayed_volume_l(
+            intervals_to_states(intervals, cfg["_n_nozzles"]), p_ref, params,
+            controller=c["volume_controller"], seed=seed)
+        metrics["replayed_volume"]["controller"] = c["volume_controller"]
+    return {"metrics": metrics}
