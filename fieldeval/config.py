@@ -170,9 +170,30 @@ def load_pipeline(path: str | Path) -> dict[str, Any]:
     if cfg["detect"]["detector"] == "cnn":
         raise FieldevalError(f"{path}: [detect].detector = 'cnn' is not built yet in this version of fieldeval "
                              "(only 'exg-otsu'); see the project's issue on learned detection")
+    for section in ("schedule", "actuate"):
+        if "valve_fit" in cfg[section]:
+            cfg[section].update(_timing_from_fit(path, text, section, cfg[section].pop("valve_fit")))
     cfg["_source"] = str(path)
     cfg["_n_nozzles"] = n_nozzles
     return cfg
+
+
+def _timing_from_fit(pipeline: Path, text: str, section: str, fit_file: str) -> dict[str, float]:
+    """Y1 / Y2 (s) at the optimum of a ``fieldeval valve fit --json`` result (Zhou Eq 4-5);
+    the file name is relative to the pipeline file. The values replace valve_open_s and
+    valve_close_s, so they enter the stage cache keys like any other parameter."""
+    from .hydraulics.valve_rsm import timing_from_fit
+
+    fit_path = (pipeline.parent / fit_file) if not Path(fit_file).is_absolute() else Path(fit_file)
+    where = f"{pipeline}:{_line_of(text, [section, 'valve_fit'])}: [{section}].valve_fit"
+    try:
+        fit = json.loads(fit_path.read_text())
+        timing = timing_from_fit(fit)
+    except FileNotFoundError:
+        raise FieldevalError(f"{where}: {fit_path} does not exist (make it with `fieldeval valve fit LOG --json FILE`)") from None
+    except (ValueError, KeyError, TypeError) as exc:
+        raise FieldevalError(f"{where}: {fit_path} is not a `fieldeval valve fit --json` result ({exc})") from None
+    return {"valve_open_s": timing["valve_open_s"], "valve_close_s": timing["valve_close_s"]}
 
 
 def resolve_pipeline_path(name_or_path: str) -> Path:

@@ -27,14 +27,21 @@ def add_subcommands(subparsers) -> None:
 
 def run_simulate(args: argparse.Namespace) -> int:
     from . import SCENARIOS, simulate
+    from .valve_bench import BENCH_DESCRIPTION, BENCH_SCENARIO, simulate_valve_bench
 
     if args.list:
-        width = max(len(n) for n in SCENARIOS)
-        for name in sorted(SCENARIOS):
-            print(f"{name:<{width}}  {SCENARIOS[name].description}")
+        described = {**{n: s.description for n, s in SCENARIOS.items()}, BENCH_SCENARIO: BENCH_DESCRIPTION}
+        width = max(len(n) for n in described)
+        for name in sorted(described):
+            print(f"{name:<{width}}  {described[name]}")
         return 0
     if not args.scenario or not args.out:
         raise FieldevalError("simulate needs --scenario NAME and --out FILE (or --list)")
+    if args.scenario == BENCH_SCENARIO:
+        truth = simulate_valve_bench(args.out, 0 if args.seed is None else args.seed)
+        print(f"{args.out}: {BENCH_SCENARIO}: {truth['trial'].nunique()} trials, {len(truth)} pulses "
+              f"(fit it with `fieldeval valve fit {args.out}`)")
+        return 0
     start = time.perf_counter()
     s = simulate(args.scenario, args.out, args.seed, length_factor=args.length_factor,
                  width_px=args.width, height_px=args.height, fps=args.fps)

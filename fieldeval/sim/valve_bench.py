@@ -69,6 +69,12 @@ def _pressure_trace(t_s: np.ndarray, edges: list[tuple[float, float]], supply_pa
     return p
 
 
+#: The valve bench as a ``fieldeval simulate`` scenario.
+BENCH_SCENARIO = "zhou2021_valve_bench"
+BENCH_DESCRIPTION = ("Zhou Fig 2 / Eq 4-5: solenoid-valve pulse experiment, Box-Behnken design over drive "
+                     "voltage, initial pulse width and hold duty, nozzle pressure at 2 kHz")
+
+
 def simulate_valve_bench(out: str | Path, seed: int = 0, *, design: pd.DataFrame | None = None,
                          pulses_per_trial: int = 3, center_points: int = 3, replicates: int = 1,
                          rate_hz: float = 2000.0, on_s: float = 0.20, off_s: float = 0.15,
