@@ -75,6 +75,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "droplet_speed_m_s": 8.0,
         "volume_model": "hydraulics",
     },
+    "deposition": {"enabled": False, "droplets_per_step": 20},
     "control": {"enabled": True, "controllers": ["cascaded", "df_cascaded"], "volume_controller": "df_cascaded"},
     "evaluate": {"detection_iou": 0.5, "bootstrap_samples": 2000, "command_tolerance_s": 0.05},
 }

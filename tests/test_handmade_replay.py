@@ -141,3 +141,15 @@ def test_volume_matches_orifice_flow(handmade):
     open_s = t_a + 0.020 - 0.050
     assert ch["target_l"] == pytest.approx(open_s / 60.0, rel=1e-3)
     assert ch["saving"] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_optional_deposition_stage(handmade, tmp_path):
+    """[deposition] on: the one spray event is flown over a cabbage scaled to the plant; some
+    but not all of the spray lands on it (Zhou Eq 20)."""
+    log, pipe, d = handmade
+    p = tmp_path / "dep.toml"
+    p.write_text(pipe.read_text() + "\n[deposition]\nenabled = true\ndroplets_per_step = 10\n")
+    m = run_log(log, tmp_path / "out", pipeline=str(p))
+    dep = m["deposition"]
+    assert dep["n_events"] == 1
+    assert 0.0 < dep["mean_deposition_rate"] < 1.0

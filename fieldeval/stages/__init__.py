@@ -11,6 +11,7 @@ from .schedule import schedule
 from .actuate import actuate
 from .footprint import footprint
 from .control import control
+from .deposition import deposition
 from .evaluate import evaluate
 
-STAGES = [read, detect, localize, register, schedule, actuate, footprint, control, evaluate]
+STAGES = [read, detect, localize, register, schedule, actuate, footprint, control, deposition, evaluate]

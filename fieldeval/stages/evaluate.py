@@ -131,7 +131,7 @@ def data_quality(read: dict, detect: dict, register: dict) -> dict:
 
 @stage(version=1, sections=("pipeline", "rig", "actuate", "evaluate"))
 def evaluate(read: dict, detect: dict, localize: dict, register: dict, schedule: dict, actuate: dict,
-             footprint: dict, control: dict, cfg) -> dict:
+             footprint: dict, control: dict, deposition: dict, cfg) -> dict:
     """``metrics`` (the deterministic part of metrics.json) and ``plant_deviations``."""
     p = cfg["evaluate"]
     seed = int(cfg["pipeline"]["seed"])
@@ -159,6 +159,7 @@ def evaluate(read: dict, detect: dict, localize: dict, register: dict, schedule:
     else:
         metrics["chemical"]["model"] = "orifice at the recorded pressure"
     metrics["control"] = control["metrics"]
+    metrics["deposition"] = deposition["metrics"]
     metrics["detection"] = detection_quality(detect, read, p["detection_iou"])
     if "recorded_intervals" in read:
         metrics["command_agreement"] = agreement.command_agreement(
