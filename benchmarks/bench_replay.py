@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import subprocess
 import sys
 import tempfile
@@ -81,11 +80,16 @@ def main() -> None:
     duration_s = float(info["duration_s"])
     print(f"log: {log.name}: {info['n_frames']} frames, {duration_s:.1f} s, {log.stat().st_size / 1e6:.1f} MB")
 
+    from fieldeval.logs import roles
     from fieldeval.logs.reader import open_log
     from fieldeval.run import pipeline_for_log
+    from fieldeval.stages.detect import decode_reduction_for
+    import fieldeval.hydraulics.replay  # noqa: F401  (import time is start-up, not throughput)
 
     with open_log(log) as lg:
-        reduction = int(load_pipeline(pipeline_for_log(lg, None))["detect"]["decode_reduction"])
+        params = load_pipeline(pipeline_for_log(lg, None))["detect"]
+        reduction = decode_reduction_for(next(roles.iter_frames(lg, "/camera/image/compressed")), params)
+    n_full, t_full = decode_only(log, 1)
     n_dec, t_dec = decode_only(log, reduction)
     t0 = time.perf_counter()
     m = run_log(log, work / "run")
@@ -93,13 +97,16 @@ def main() -> None:
     n = m["performance"]["frames"]
     res = {
         "frames": n,
+        "decode_only_full_fps": n_full / t_full,
+        "decode_reduction": reduction,
         "decode_only_fps": n_dec / t_dec,
         "replay_fps": n / t_run,
         "replay_x_realtime": duration_s / t_run,
         "replay_over_decode": (n / t_run) / (n_dec / t_dec),
         "stage_seconds": m["performance"]["stage_seconds"],
     }
-    print(f"decode only : {res['decode_only_fps']:8.0f} frames/s (reduction {reduction})")
+    print(f"decode only : {res['decode_only_full_fps']:8.0f} frames/s at full size, "
+          f"{res['decode_only_fps']:.0f} frames/s at 1/{reduction} (the pipeline's decode)")
     print(f"full replay : {res['replay_fps']:8.0f} frames/s = {res['replay_x_realtime']:.1f}x real time "
           f"= {res['replay_over_decode']:.2f} of decode-only")
     print("stage seconds:", {k: round(v, 3) for k, v in res["stage_seconds"].items()})

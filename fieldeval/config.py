@@ -45,7 +45,8 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     },
     "detect": {
         "detector": "exg-otsu",
-        "decode_reduction": 1,
+        "decode_reduction": "auto",
+        "detect_width_px": 320,
         "merge_distance_px": 30.0,
         "min_area_px": 40,
         "min_exg": 20.0,

@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 
 import numpy as np
 
@@ -113,6 +114,13 @@ def step_metrics(t_s, y, y_final: float | None = None, y_initial: float | None =
             "peak": peak, "peak_time_s": float(t[k] - t[0])}
 
 
+@lru_cache(maxsize=64)
+def _butter_sos(order: int, cutoff_hz: float, fs_hz: float) -> np.ndarray:
+    from scipy.signal import butter
+
+    return butter(order, cutoff_hz, btype="low", fs=fs_hz, output="sos")
+
+
 def lowpass(x, fs_hz: float, cutoff_hz: float, order: int = 2, zero_phase: bool = True,
             padtype: str = "odd") -> np.ndarray:
     """Butterworth low-pass of ``x`` sampled at ``fs_hz``; zero-phase (forward-backward) by default.
@@ -121,13 +129,13 @@ def lowpass(x, fs_hz: float, cutoff_hz: float, order: int = 2, zero_phase: bool 
     scipy's default) or ``even`` (mirror: does not amplify the noise of the end samples,
     better where the signal is flat at the ends), over about three filter time constants.
     """
-    from scipy.signal import butter, sosfilt, sosfilt_zi, sosfiltfilt
+    from scipy.signal import sosfilt, sosfilt_zi, sosfiltfilt
 
     x = np.asarray(x, float)
     if not (0 < cutoff_hz < fs_hz / 2):
         raise FieldevalError(f"low-pass: cutoff {cutoff_hz} Hz must lie in (0, {fs_hz / 2:g}) Hz "
                              f"(half the {fs_hz:g} Hz sample rate)")
-    sos = butter(order, cutoff_hz, btype="low", fs=fs_hz, output="sos")
+    sos = _butter_sos(int(order), float(cutoff_hz), float(fs_hz))
     if x.size == 0:
         return x.copy()
     if zero_phase:

@@ -458,12 +458,27 @@ def _validator(role: str):
     return Draft202012Validator(schema)
 
 
+@lru_cache(maxsize=None)
+def _fast_check(role: str):
+    """The same schema compiled to Python by fastjsonschema (tens of times faster than
+    jsonschema, which matters for one boxes message per frame); jsonschema only runs to
+    word the error when this one rejects an object."""
+    import fastjsonschema
+
+    return fastjsonschema.compile(json.loads((schemas_dir() / GT_SCHEMAS[role][1]).read_text()))
+
+
 def validate_gt(obj: Any, role: str, where: str) -> dict:
     """Check a parsed ground-truth object against its schema and the orderings a schema
     cannot express; FieldevalError naming ``where`` and the JSON path."""
+    import fastjsonschema
     from jsonschema.exceptions import best_match
 
-    err = best_match(_validator(role).iter_errors(obj))
+    try:
+        _fast_check(role)(obj)
+        err = None
+    except fastjsonschema.JsonSchemaException:
+        err = best_match(_validator(role).iter_errors(obj))
     if err is not None:
         raise FieldevalError(f"{where}: ground truth does not match {GT_SCHEMAS[role][1]} at "
                              f"{err.json_path}: {err.message}")

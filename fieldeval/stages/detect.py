@@ -11,6 +11,7 @@ plugs in through :func:`make_detector`.
 
 from __future__ import annotations
 
+import itertools
 from typing import Callable
 
 import cv2
@@ -89,7 +90,7 @@ def exg_otsu_detector(*, merge_distance_px: float, min_area_px: int, min_exg: fl
 
     def detect(image_bgr: np.ndarray) -> np.ndarray:
         mask = otsu_mask(excess_green(image_bgr), min_exg)
-        n, _, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+        n, _, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8, ltype=cv2.CV_16U if mask.size < 65535 * 64 else cv2.CV_32S)
         st = stats[1:]
         st = st[st[:, cv2.CC_STAT_AREA] >= min_area_px]
         if len(st) == 0:
@@ -125,17 +126,32 @@ def decode_frame(frame: roles.Frame, reduction: int) -> np.ndarray | None:
     return cv2.imdecode(buf, _REDUCED[reduction])
 
 
-@stage(version=1, sections=("topics", "detect"))
+def decode_reduction_for(frame: roles.Frame | None, params: dict) -> int:
+    """``[detect].decode_reduction``, or for ``"auto"`` the largest of 1, 2, 4, 8 that keeps
+    the decoded width at least ``detect_width_px`` (JPEG decodes 2-8x smaller almost for free)."""
+    r = params["decode_reduction"]
+    if r != "auto":
+        return int(r)
+    img = decode_frame(frame, 1) if frame is not None else None
+    if img is None:
+        return 1
+    width = img.shape[1]
+    return max([k for k in (1, 2, 4, 8) if width / k >= params["detect_width_px"]] or [1])
+
+
+@stage(version=2, sections=("topics", "detect"))
 def detect(log, cfg) -> dict:
     """Detect plants in every frame. Outputs ``frames`` (one row per frame with its status)
     and ``detections`` (boxes in full-resolution pixels)."""
     params = cfg["detect"]
     topic = cfg["topics"]["frames"]
     roles.require(log, cfg["topics"], "frames")
-    reduction = int(params["decode_reduction"])
+    frames_iter = roles.iter_frames(log, topic)
+    first = next(frames_iter, None)
+    reduction = decode_reduction_for(first, params)
     detector = make_detector(params, 1.0 / reduction)
     frame_rows, det_rows = [], []
-    for frame in roles.iter_frames(log, topic):
+    for frame in itertools.chain([first] if first else [], frames_iter):
         img = decode_frame(frame, reduction)
         if img is None:
             frame_rows.append((frame.index, frame.stamp_ns, frame.log_time_ns, 0, 0, "undecodable", 0))
