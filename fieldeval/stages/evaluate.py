@@ -115,6 +115,17 @@ def registration_quality(plants: pd.DataFrame, odo: pd.DataFrame, gt_plants: pd.
     return out
 
 
+def onboard_truth(plants: pd.DataFrame, stains: pd.DataFrame, seed: int, n_boot: int) -> dict:
+    """What the machine itself did in the field, from the surveyed stains of its recorded
+    commands (Zhou measured these with a ruler): deviations and correct-spray rate."""
+    bands = stains.assign(t_on_ns=0, t_off_ns=0)[["nozzle", "t_on_ns", "t_off_ns", "y_start_m", "y_end_m"]]
+    dev = deviation.plant_deviations(plants, bands)
+    d_u, d_l = dev["d_u_mm"].to_numpy(float), dev["d_l_mm"].to_numpy(float)
+    return {"spray_deviation": {k: stats.deviation_summary(v, seed=seed, n_boot=n_boot) for k, v in
+                                (("d_u_mm", d_u), ("d_l_mm", d_l), ("pooled_mm", np.concatenate([d_u, d_l])))},
+            "correct_spray": stats.correct_spray(dev, deviation.stray_bands(plants, bands))}
+
+
 def data_quality(read: dict, detect: dict, register: dict) -> dict:
     frames = detect["frames"]
     skipped = frames[frames["status"] != "ok"]
@@ -168,6 +179,8 @@ def evaluate(read: dict, detect: dict, localize: dict, register: dict, schedule:
         metrics["command_agreement"] = _unavailable("the log has no recorded valve commands (role valves)")
     if "gt_stains" in read and "recorded_bands" in footprint:
         metrics["footprint_check"] = stains_check(footprint["recorded_bands"], read["gt_stains"])
+    if "gt_stains" in read and "gt_plants" in read:
+        metrics["onboard"] = onboard_truth(read["gt_plants"], read["gt_stains"], seed, p["bootstrap_samples"])
     if "gt_plants" in read:
         metrics["registration"] = registration_quality(register["plants"], localize["odometry"],
                                                        read["gt_plants"], read.get("gt_pose"))
