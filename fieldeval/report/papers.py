@@ -88,6 +88,7 @@ def zhou2021(out_dir: Path, logs: list[str] | None, runs_dir: Path, progress: bo
         "table1_d_u": zhou_table1_rows(metrics, "d_u"),
         "table1_d_l": zhou_table1_rows(metrics, "d_l"),
         "table1_vs_paper": zhou_table1_comparison(metrics, which="pooled"),
+        "table1_onboard": zhou_table1_rows({n: m["onboard"] for n, m in metrics.items() if "onboard" in m}, "pooled"),
         "summary": _summary_rows("zhou2021", metrics),
     }
     captions = {
@@ -95,9 +96,12 @@ def zhou2021(out_dir: Path, logs: list[str] | None, runs_dir: Path, progress: bo
         "table1_d_u": "Spray deviation d_u (mm) per experiment.",
         "table1_d_l": "Spray deviation d_l (mm) per experiment.",
         "table1_vs_paper": "Table 1: paper versus this replay (mm).",
+        "table1_onboard": "Table 1 of the machine itself: its recorded commands' surveyed stains against the "
+                          "surveyed plants (mm), the measurement Zhou et al. made with a ruler.",
         "summary": "Correct spray action, coverage, saving versus uniform spray and detection per experiment.",
     }
     columns = {"table1": TABLE1_COLUMNS, "table1_d_u": TABLE1_COLUMNS, "table1_d_l": TABLE1_COLUMNS,
+               "table1_onboard": TABLE1_COLUMNS,
                "table1_vs_paper": COMPARISON_COLUMNS, "summary": SUMMARY_COLUMNS}
     written: list[Path] = []
     for name, rows in tables.items():
