@@ -5,8 +5,8 @@ A stage is a plain function decorated with :func:`stage`. Its parameters name it
 stage declares are hashed) and the names of upstream stages, whose outputs arrive as
 ``dict[str, DataFrame | dict]``. The graph is derived from the signatures (Hamilton-style),
 not hand-wired. Each stage's outputs are stored under a key = sha256(stage name, stage
-version, its pipeline sections, the keys of its inputs); a stage whose key is unchanged is
-loaded from the cache instead of run (DVC-style). The runner knows nothing about sprayers.
+version, fieldeval's source code, its pipeline sections, the keys of its inputs); a stage
+whose key is unchanged is loaded from the cache instead of run (DVC-style). The runner knows nothing about sprayers.
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ import json
 import shutil
 import time
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 from typing import Any, Callable
 
@@ -82,8 +83,19 @@ def file_sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+@lru_cache(maxsize=1)
+def code_fingerprint() -> str:
+    """sha256 of fieldeval's own source files: any code change invalidates cached stage
+    outputs, so a forgotten version bump can never serve stale results."""
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*.py")):
+        h.update(str(p.relative_to(root)).encode() + b"\0" + p.read_bytes())
+    return h.hexdigest()
+
+
 def stage_key(s: Stage, cfg: dict, input_keys: dict[str, str]) -> str:
-    payload = {"stage": s.name, "version": s.version,
+    payload = {"stage": s.name, "version": s.version, "code": code_fingerprint(),
                "params": {sec: cfg.get(sec) for sec in s.sections}, "inputs": input_keys}
     return hashlib.sha256(dumps_json(payload).encode()).hexdigest()
 
