@@ -120,7 +120,9 @@ def test_cli_list_and_simulate(tmp_path, capsys):
     args = parser.parse_args(["simulate", "--list"])
     assert args.func(args) == 0
     listed = capsys.readouterr().out.splitlines()
-    assert sorted(line.split()[0] for line in listed) == sorted(SCENARIOS)
+    from fieldeval.sim.valve_bench import BENCH_SCENARIO
+
+    assert sorted(line.split()[0] for line in listed) == sorted([*SCENARIOS, BENCH_SCENARIO])
     out = tmp_path / "cli.mcap"
     args = parser.parse_args(["simulate", "--scenario", "zhou2021_E2", "--out", str(out), "--length-factor", "0.1",
                               "--seed", "5"])
