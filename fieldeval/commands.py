@@ -17,26 +17,31 @@ def _progress(log_name: str):
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from .run import run_log
+    from .run import output_dirs, run_log, run_logs
 
     logs = [Path(p) for p in args.logs]
-    stems = [p.name.removesuffix(".mcap").removesuffix(".bag") for p in logs]
-    if len(set(stems)) != len(stems):
-        raise FieldevalError("several logs share a name; their output folders would collide: " + ", ".join(stems))
-    failed = 0
-    for log, stem in zip(logs, stems):
-        out = Path(args.out) if len(logs) == 1 else Path(args.out) / stem
-        print(f"fieldeval run: {log} -> {out}/metrics.json", file=sys.stderr)
-        try:
-            m = run_log(log, out, pipeline=args.pipeline, cache_dir=args.cache,
-                        progress=None if args.quiet else _progress(stem))
-        except FieldevalError as exc:
-            if len(logs) == 1:
-                raise
-            print(f"fieldeval run: error: {exc}", file=sys.stderr)
-            failed += 1
-            continue
-        print(summary_line(stem, m))
+    outs = output_dirs(logs, Path(args.out))
+    if len(logs) == 1:  # one log: errors propagate as one line, per-stage progress
+        print(f"fieldeval run: {logs[0]} -> {outs[0]}/metrics.json", file=sys.stderr)
+        m = run_log(logs[0], outs[0], pipeline=args.pipeline, cache_dir=args.cache,
+                    progress=None if args.quiet else _progress(outs[0].name))
+        print(summary_line(logs[0].name, m))
+        return 0
+    where = dict(zip(logs, outs))
+
+    def done(log: Path, res: dict) -> None:
+        if "error" in res:
+            print(f"fieldeval run: {log}: error: {res['error']}", file=sys.stderr)
+        else:
+            print(summary_line(log.name, res["metrics"]))
+            if not args.quiet:
+                print(f"  -> {where[log]}/metrics.json", file=sys.stderr)
+
+    results = run_logs(logs, Path(args.out), pipeline=args.pipeline, cache_dir=args.cache, jobs=args.jobs,
+                       on_done=done)
+    failed = sum("error" in r for r in results)
+    if failed:
+        print(f"fieldeval run: {failed} of {len(logs)} logs failed", file=sys.stderr)
     return 2 if failed else 0
 
 
@@ -87,6 +92,8 @@ def add_subcommands(sub) -> None:
     p.add_argument("--pipeline", help="pipeline file (default: the one the log names in its metadata)")
     p.add_argument("--out", default="out", help="output folder (default: %(default)s)")
     p.add_argument("--cache", help="stage cache folder (default: OUT/.fieldeval-cache)")
+    p.add_argument("-j", "--jobs", type=int, default=1,
+                   help="replay several logs in parallel: one Dask worker process per job (default: %(default)s)")
     p.add_argument("-q", "--quiet", action="store_true", help="no per-stage progress")
     p.set_defaults(func=cmd_run)
 

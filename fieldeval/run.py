@@ -98,3 +98,52 @@ def run_log(log_path: str | Path, out_dir: str | Path, *, pipeline: str | None =
     })
     write_json(out_dir / "metrics.json", metrics)
     return metrics
+
+
+def output_dirs(logs: list[Path], out_dir: Path) -> list[Path]:
+    """``out_dir`` for one log, ``out_dir/<log name>`` for several (names must differ)."""
+    stems = [p.name.removesuffix(".mcap").removesuffix(".bag") for p in logs]
+    if len(set(stems)) != len(stems):
+        raise FieldevalError("several logs share a name; their output folders would collide: " + ", ".join(stems))
+    return [out_dir] if len(logs) == 1 else [out_dir / s for s in stems]
+
+
+def _run_one(log: str, out: str, pipeline: str | None, cache_dir: str | None) -> dict:
+    """One log, never raising: ``{"metrics": ...}`` or ``{"error": one line}`` (Dask task)."""
+    try:
+        return {"metrics": run_log(log, out, pipeline=pipeline, cache_dir=cache_dir)}
+    except FieldevalError as exc:
+        return {"error": str(exc)}
+    except Exception as exc:  # a bug, not bad input: still one line per log, the others go on
+        return {"error": f"internal error ({type(exc).__name__}: {exc}); please report it"}
+
+
+def run_logs(logs: list[str | Path], out_dir: str | Path, *, pipeline: str | None = None,
+             cache_dir: str | Path | None = None, jobs: int = 1,
+             on_done: Callable[[Path, dict], None] | None = None) -> list[dict]:
+    """Replay several logs, in this process (``jobs=1``) or as one Dask task per log on a
+    local cluster of ``jobs`` worker processes. Results (``{"metrics"}`` or ``{"error"}``)
+    come back in input order and are identical for any executor; one log's failure never
+    stops the others. ``on_done(log, result)`` is called as each log finishes."""
+    logs = [Path(p) for p in logs]
+    outs = output_dirs(logs, Path(out_dir))
+    args = [(str(lg), str(o), pipeline, str(cache_dir) if cache_dir else None) for lg, o in zip(logs, outs)]
+    results: list[dict | None] = [None] * len(logs)
+    if jobs <= 1 or len(logs) == 1:
+        for i, a in enumerate(args):
+            results[i] = _run_one(*a)
+            if on_done:
+                on_done(logs[i], results[i])
+        return results  # type: ignore[return-value]
+    from dask.distributed import Client, LocalCluster, as_completed
+
+    with LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        futures = [client.submit(_run_one, *a, key=f"fieldeval-run-{i}-{a[0]}", pure=False) for i, a in enumerate(args)]
+        index = {f.key: i for i, f in enumerate(futures)}
+        for fut, res in as_completed(futures, with_results=True):
+            i = index[fut.key]
+            results[i] = res
+            if on_done:
+                on_done(logs[i], res)
+    return results  # type: ignore[return-value]
