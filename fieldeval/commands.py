@@ -26,7 +26,15 @@ def cmd_run(args: argparse.Namespace) -> int:
         m = run_log(logs[0], outs[0], pipeline=args.pipeline, cache_dir=args.cache,
                     progress=None if args.quiet else _progress(outs[0].name))
         print(summary_line(logs[0].name, m))
+        if args.rerun:
+            from .config import load_pipeline
+            from .report.rerun_export import export_rerun
+
+            topics = load_pipeline(_manifest_pipeline(outs[0]))["topics"]
+            print(f"fieldeval run: Rerun recording {export_rerun(logs[0], outs[0], args.rerun, topics)}", file=sys.stderr)
         return 0
+    if args.rerun:
+        raise FieldevalError("--rerun takes one log")
     where = dict(zip(logs, outs))
 
     def done(log: Path, res: dict) -> None:
@@ -43,6 +51,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     if failed:
         print(f"fieldeval run: {failed} of {len(logs)} logs failed", file=sys.stderr)
     return 2 if failed else 0
+
+
+def _manifest_pipeline(run_dir: Path) -> str:
+    import json
+
+    return json.loads((run_dir / "manifest.json").read_text())["pipeline"]["path"]
 
 
 def summary_line(name: str, m: dict) -> str:
@@ -94,6 +108,8 @@ def add_subcommands(sub) -> None:
     p.add_argument("--cache", help="stage cache folder (default: OUT/.fieldeval-cache)")
     p.add_argument("-j", "--jobs", type=int, default=1,
                    help="replay several logs in parallel: one Dask worker process per job (default: %(default)s)")
+    p.add_argument("--rerun", metavar="FILE.rrd",
+                   help="also write a Rerun recording of the replay (one log only; open with `rerun FILE.rrd`)")
     p.add_argument("-q", "--quiet", action="store_true", help="no per-stage progress")
     p.set_defaults(func=cmd_run)
 
