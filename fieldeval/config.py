@@ -77,7 +77,8 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "volume_model": "hydraulics",
     },
     "deposition": {"enabled": False, "droplets_per_step": 20},
-    "control": {"enabled": True, "controllers": ["cascaded", "df_cascaded"], "volume_controller": "df_cascaded"},
+    "control": {"enabled": True, "controllers": ["cascaded", "df_cascaded"], "volume_controller": "df_cascaded",
+                "relief_nozzles": 2.0},
     "evaluate": {"detection_iou": 0.5, "bootstrap_samples": 2000, "command_tolerance_s": 0.05},
 }
 

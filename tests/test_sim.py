@@ -27,7 +27,6 @@ from fieldeval.errors import FieldevalError
 from fieldeval.geometry import camera_rotation, ground_to_pixel, intrinsic_matrix
 from fieldeval.sim import SCENARIOS, simulate
 from fieldeval.sim import cli as sim_cli
-from fieldeval.sim.hydraulics import BoomParams, simulate_boom
 from fieldeval.sim.onboard import detect
 
 REPO = Path(fieldeval.__file__).resolve().parent.parent
@@ -494,48 +493,21 @@ def test_detector_drops_under_glare_only():
 
 # ---------------------------------------------------------------- hydraulics
 
-def _nasir_boom(**kw) -> BoomParams:
-    hp = SCENARIOS["nasir2023_tobacco"].hydraulics
-    base = dict(nominal_pressure_pa=137895.0, nozzle_flow_lpm=0.856, n_nozzles=5,
-                pump_flow_max_lpm=hp.pump_flow_max_lpm, pump_deadband_pwm=hp.pump_deadband_pwm,
-                pump_shutoff_pa=hp.pump_shutoff_pa, kp_pwm_per_pa=hp.kp_pwm / 137895.0,
-                ki_pwm_per_pa_s=hp.ki_pwm_per_s / 137895.0, sensor_noise_pa=1500.0)
-    base.update(kw)
-    return BoomParams(**base)
-
-
-@pytest.mark.parametrize("n_open,table4_pwm", [(1, 113), (3, 194), (5, 250)])
-def test_boom_settles_at_set_point_with_hand_solved_pwm(n_open, table4_pwm):
-    """PI integral action removes the steady error; the pump PWM then balances the flows:
-    Q_max (u - u0)/(255 - u0) (1 - P/P_shut) = (n + k_leak) Q_n  (orifice at P = P_n)."""
-    prm = _nasir_boom()
-    n = 12_000
-    opening = np.zeros((n, 5))
-    opening[2000:, :n_open] = 1.0
-    tr = simulate_boom(opening, prm, np.random.default_rng(1))
-    tail = tr.t_s > 9.0
-    assert tr.pressure_pa[tail].mean() == pytest.approx(prm.nominal_pressure_pa, rel=0.005)
-    u = prm.pump_deadband_pwm + ((n_open + prm.leak_fraction) * prm.nozzle_flow_lpm * (255 - prm.pump_deadband_pwm)
-                                 / (prm.pump_flow_max_lpm * (1 - prm.nominal_pressure_pa / prm.pump_shutoff_pa)))
-    assert tr.pwm[tr.control_t_s > 9.0].mean() == pytest.approx(u, abs=1.5)
-    assert abs(u - table4_pwm) < 20  # calibration against Nasir Table 4 (20 psi)
-    noise = tr.sensor_pa - np.interp(tr.sensor_t_s, tr.t_s, tr.pressure_pa)
-    assert noise[tr.sensor_t_s > 1].std() == pytest.approx(1500.0, rel=0.1)
-
-
-def test_boom_dips_on_opening_and_spikes_on_closing():
-    prm = _nasir_boom(sensor_noise_pa=0.0)
-    n = 9000
-    opening = np.zeros((n, 5))
-    opening[:, :2] = 1.0
-    opening[3000:6000, 2] = 1.0
-    tr = simulate_boom(opening, prm, np.random.default_rng(0))
-    p_ref = prm.nominal_pressure_pa
-    before = tr.pressure_pa[2500:3000]
-    assert np.abs(before - p_ref).max() < 0.01 * p_ref
-    assert tr.pressure_pa[3000:3500].min() < 0.95 * p_ref   # a third valve opens: dip
-    assert tr.pressure_pa[6000:6500].max() > 1.05 * p_ref   # it closes: spike
-    assert abs(tr.pressure_pa[5500:6000].mean() - p_ref) < 0.01 * p_ref
+def test_logged_pressure_follows_the_valves(logs):
+    """The pressure topic comes from the calibrated boom under the scenario's controller:
+    at the 20 psi set point before spraying starts, disturbed by valve switching, capped by
+    the relief valve (1.25 x the set point, plus its flow's pressure rise and sensor noise)."""
+    log = logs["nasir2023_tobacco"]
+    msgs = log["topics"]["/boom/pressure"]
+    t = np.array([_stamp(m) for _, m in msgs]) - T0_NS
+    p = np.array([m.fluid_pressure for _, m in msgs])
+    first_open = min(_stamp(m) for _, m in log["topics"]["/valves/command"] if any(m.open)) - T0_NS
+    before = p[t < first_open]
+    assert np.mean(before) == pytest.approx(137895.0, rel=0.06)  # closed boom: the pump creeps above its dead band
+    assert p.std() > 3 * before.std()             # valve switching disturbs it
+    assert p.max() < 1.45 * 137895.0
+    pwm = np.array([m.data for _, m in log["topics"]["/pump/command"]])
+    assert 0 <= pwm.min() and pwm.max() <= 255
 
 
 # ---------------------------------------------------------------- overrides and determinism

@@ -31,6 +31,8 @@ plausible values for a 12 V diaphragm pump and a short hose boom (see ``BoomPara
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
 
@@ -63,6 +65,12 @@ class BoomParams:
 
     #: Orifice coefficient of each nozzle incl. its valve and fittings, l/min per sqrt(Pa).
     nozzle_k_lpm_per_sqrt_pa: tuple[float, ...] = _K_TABLE4
+    #: Pressure relief valve back to the tank: closed below ``relief_crack_pa``, above it a
+    #: linear flow of ``relief_lpm_per_pa`` per Pa. None by default (Nasir's Table 4 and Fig 12
+    #: experiments never close every valve); a boom that often has every valve shut needs one,
+    #: or it keeps whatever pressure the last closure left.
+    relief_crack_pa: float = math.inf
+    relief_lpm_per_pa: float = 0.0
     #: Pump free-delivery curve knots: PWM duty -> flow at zero pressure (l/min). The first
     #: knot is the dead band (zero flow), monotone cubic (PCHIP) in between, linear to the
     #: last knot; the duty is clipped to [0, pwm_max] (saturation).

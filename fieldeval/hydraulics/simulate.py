@@ -64,6 +64,8 @@ def simulate(open_frac: np.ndarray, params: BoomParams, dt_s: float = 0.001, *,
     c_l = params.compliance_m3_per_pa * LPM_PER_M3_S
     h = dt_s / c_l                                     # Pa per (l/min) per step
     w_r = 2 * math.pi * params.ripple_hz_per_lpm * dt_s
+    p_crack = params.relief_crack_pa
+    g_rel = h * params.relief_lpm_per_pa
     u_max = params.pwm_max
 
     # initial state
@@ -138,6 +140,8 @@ def simulate(open_frac: np.ndarray, params: BoomParams, dt_s: float = 0.001, *,
                 p = r * r
             else:
                 p = 0.0
+            if p > p_crack:                            # relief valve above its crack pressure (implicit)
+                p = (p + g_rel * p_crack) / (1.0 + g_rel)
             y += a_s * (p - y)
             phase += w_r * q
             out_p[i] = p
@@ -184,6 +188,8 @@ def simulate(open_frac: np.ndarray, params: BoomParams, dt_s: float = 0.001, *,
                 p = r * r
             else:
                 p = 0.0
+            if p > p_crack:                            # relief valve above its crack pressure (implicit)
+                p = (p + g_rel * p_crack) / (1.0 + g_rel)
             y += a_s * (p - y)                         # sensor lag, noise, pump pulsation
             phase += w_r * q
             meas = y + nz + ripple_a * sin(phase)

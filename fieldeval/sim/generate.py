@@ -21,7 +21,7 @@ from fieldeval.geometry import intrinsic_matrix
 
 from . import record as rec
 from .field import Mosaic, build_field, layout
-from .hydraulics import BoomParams, simulate_boom
+from .hydraulics import boom_trace
 from .lighting import Lighting, channel_gain, exposure_error, make_lighting, shadow_mask, shadow_polygons
 from .onboard import command_stream, decide, detect
 from .render import apply_camera_effects, encode_jpeg, image_footprint, warp_ground
@@ -112,15 +112,7 @@ def _simulate(sc: Scenario, out: Path, seed: int, length_factor: float, cam: Cam
     intervals = valve_intervals([(_t(ns), st) for ns, st in cmds_ns], rig.n_nozzles, t_end)
     stain_list = stains(intervals, motion, rig, sc.machine)
 
-    hp = sc.hydraulics
-    params = BoomParams(nominal_pressure_pa=rig.nominal_pressure_pa, nozzle_flow_lpm=rig.nozzle_flow_lpm,
-                        n_nozzles=rig.n_nozzles, pump_flow_max_lpm=hp.pump_flow_max_lpm,
-                        pump_deadband_pwm=hp.pump_deadband_pwm, pump_shutoff_pa=hp.pump_shutoff_pa,
-                        kp_pwm_per_pa=hp.kp_pwm / rig.nominal_pressure_pa,
-                        ki_pwm_per_pa_s=hp.ki_pwm_per_s / rig.nominal_pressure_pa,
-                        sensor_noise_pa=hp.sensor_noise_frac * rig.nominal_pressure_pa)
-    grid = np.arange(int(math.floor(t_end / params.dt_s)) + 1) * params.dt_s
-    boom = simulate_boom(valve_opening(intervals, grid, sc.machine), params, rng["hydraulics"])
+    boom = boom_trace(sc, rig, intervals, t_end, int(rng["hydraulics"].integers(2**31)))
 
     topics = rig.topics
     end_ns = _ns(t_end) + 50_000_000
@@ -131,7 +123,7 @@ def _simulate(sc: Scenario, out: Path, seed: int, length_factor: float, cam: Cam
                       rng["frames"], rng["recording"], topics),
         _wheel_stream(motion, rig, t_end, topics["wheels"]),
         ((_ns(t) + 500_000, 4, topics["pressure"], "sensor_msgs/msg/FluidPressure",
-          rec.fluid_pressure(_ns(t), p, params.sensor_noise_pa ** 2)) for t, p in zip(boom.sensor_t_s, boom.sensor_pa)),
+          rec.fluid_pressure(_ns(t), p, boom.sensor_variance_pa2)) for t, p in zip(boom.sensor_t_s, boom.sensor_pa)),
         ((_ns(t), 5, topics["pump"], "std_msgs/msg/Float32", rec.float32(u)) for t, u in zip(boom.control_t_s, boom.pwm)),
         ((ns + 200_000, 6, topics["valves"], "fieldeval_msgs/msg/ValveCommand", rec.valve_command(ns, st))
          for ns, st in cmds_ns),

@@ -114,12 +114,13 @@ class PerceptionSpec:
 
 @dataclass(frozen=True)
 class HydraulicsSpec:
-    pump_flow_max_lpm: float
-    pump_deadband_pwm: float
-    pump_shutoff_pa: float
-    sensor_noise_frac: float = 0.01   # of the nominal pressure
-    kp_pwm: float = 700.0             # PI gains: PWM per unit relative pressure error
-    ki_pwm_per_s: float = 4200.0      # (error / nominal pressure), and per second of it
+    """The boom's pressure control (the plant is fieldeval.hydraulics, calibrated to Nasir Table 4)."""
+
+    controller: str = "cascaded"      # "cascaded" (Nasir Eq 10) or "df_cascaded" (Eq 11)
+    sensor_period_s: float = 0.005    # 200 Hz pressure sensor
+    pump_period_s: float = 0.02       # 50 Hz pump command in the log
+    relief_crack_frac: float = 1.25   # relief valve opens above this many times the set point
+    relief_nozzles: float = 2.0       # ... and passes this many nozzles' flow 25 % of the set point above it
 
 
 @dataclass(frozen=True)
@@ -143,8 +144,7 @@ _ZHOU_CAMERA = CameraSpec(width_px=320, height_px=240, fx_px=230.0, fy_px=230.0,
 _NASIR_CAMERA = CameraSpec(width_px=640, height_px=480, fx_px=495.0, fy_px=495.0, cx_px=319.5, cy_px=239.5, fps=10.0)
 _ZHOU_MACHINE = MachineSpec(processing_time_s=0.033, processing_jitter_s=0.004, command_latency_s=0.006,
                             valve_open_s=0.048, valve_close_s=0.027, droplet_speed_m_s=7.5)
-_ZHOU_PUMP = HydraulicsSpec(pump_flow_max_lpm=7.4, pump_deadband_pwm=70.0, pump_shutoff_pa=6.0e5,
-                            sensor_noise_frac=0.008)
+_ZHOU_PUMP = HydraulicsSpec(controller="cascaded")
 
 SCENARIOS: dict[str, Scenario] = {s.name: s for s in [
     Scenario(
@@ -211,10 +211,8 @@ SCENARIOS: dict[str, Scenario] = {s.name: s for s in [
         machine=MachineSpec(processing_time_s=0.017, processing_jitter_s=0.003, command_latency_s=0.006,
                             valve_open_s=0.033, valve_close_s=0.028, droplet_speed_m_s=7.0),
         perception=PerceptionSpec(box_jitter_px=2.0, miss_prob=0.02, miss_prob_glare=0.5),
-        # Table 4: one valve at 20 psi needs PWM 113, five need 250; the pump is rated 1.6 GPM
-        # (6.06 l/min) and 120 psi, so the dead band is ~78 PWM.
-        hydraulics=HydraulicsSpec(pump_flow_max_lpm=6.06, pump_deadband_pwm=77.5, pump_shutoff_pa=827370.0,
-                                  sensor_noise_frac=0.012),
+        # Nasir's sprayer: the cascade with the disturbance-attenuation feed-forward (Eq 11)
+        hydraulics=HydraulicsSpec(controller="df_cascaded"),
     ),
 ]}
 

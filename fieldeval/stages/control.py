@@ -17,6 +17,7 @@ import numpy as np
 import pandas as pd
 
 from ..hydraulics import plant, replay
+from ..sim.hydraulics import with_relief
 from ..pipeline import stage
 
 
@@ -35,10 +36,12 @@ def intervals_to_states(intervals: pd.DataFrame, n_nozzles: int) -> pd.DataFrame
 
 
 def boom_params(cfg: dict) -> plant.BoomParams:
-    act = cfg["actuate"]
-    return plant.params_for_rig(cfg["_n_nozzles"], act["nozzle_flow_lpm"], act["nominal_pressure_pa"]).with_(
-        valve_latency_s=act["command_latency_s"], valve_open_s=act["valve_open_s"],
-        valve_close_s=act["valve_close_s"])
+    act, c = cfg["actuate"], cfg["control"]
+    params = plant.params_for_rig(cfg["_n_nozzles"], act["nozzle_flow_lpm"], act["nominal_pressure_pa"]).with_(
+        valve_latency_s=act["command_latency_s"], valve_open_s=act["valve_open_s"], valve_close_s=act["valve_close_s"])
+    if "relief_crack_frac" in c:
+        params = with_relief(params, act["nominal_pressure_pa"], c["relief_crack_frac"], c["relief_nozzles"])
+    return params
 
 
 @stage(version=1, sections=("pipeline", "rig", "actuate", "control"))
