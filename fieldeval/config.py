@@ -19,22 +19,12 @@ import jsonschema
 
 from .errors import FieldevalError
 from .logs.msgdefs import schemas_dir
+from .logs.roles import DEFAULT_TOPICS
 
 #: Values used where a pipeline file is silent. Sections follow the data flow.
 DEFAULTS: dict[str, dict[str, Any]] = {
     "pipeline": {"paper": "none", "seed": 0},
-    "topics": {
-        "frames": "/camera/image/compressed",
-        "camera_info": "/camera/camera_info",
-        "wheels": "/wheel/joint_states",
-        "pressure": "/boom/pressure",
-        "pump": "/pump/command",
-        "valves": "/valves/command",
-        "gt_plants": "/ground_truth/plants",
-        "gt_boxes": "/ground_truth/boxes",
-        "gt_pose": "/ground_truth/boom_pose",
-        "gt_stains": "/ground_truth/stains",
-    },
+    "topics": dict(DEFAULT_TOPICS),
     "rig": {
         "camera_tilt_deg": 0.0,
         "camera_x_m": 0.0,

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 
 from fieldeval.errors import FieldevalError
@@ -53,22 +52,3 @@ def run_simulate(args: argparse.Namespace) -> int:
           f"(timing only, not part of the log)")
     return 0
 
-
-def main(argv: list[str] | None = None) -> int:
-    """Stand-alone entry (``python -m fieldeval.sim.cli simulate ...``) until the top-level CLI
-    lists this module."""
-    parser = argparse.ArgumentParser(prog="fieldeval")
-    add_subcommands(parser.add_subparsers(dest="command", metavar="COMMAND"))
-    args = parser.parse_args(argv)
-    if not getattr(args, "func", None):
-        parser.print_help()
-        return 1
-    try:
-        return int(args.func(args) or 0)
-    except FieldevalError as exc:
-        print(f"fieldeval {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main())

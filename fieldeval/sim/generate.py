@@ -27,7 +27,7 @@ from .onboard import command_stream, decide, detect
 from .render import apply_camera_effects, encode_jpeg, image_footprint, warp_ground
 from .rig import Rig, load_rig
 from .scenarios import CameraSpec, Scenario, get_scenario
-from .truth import frame_boxes, stains, valve_intervals, valve_opening
+from .truth import frame_boxes, stains, valve_intervals
 from .vehicle import Motion, boom_y, boom_z, chassis_y, make_motion, nominal_camera, time_at_chassis_y, true_camera, wheel_positions_rad
 
 T0_NS = rec.T0_NS
