@@ -49,11 +49,15 @@ def decode_only(log_path: Path, reduction: int) -> tuple[int, float]:
 
 
 def replay_rss(log_path: Path) -> dict:
-    """Run one replay in a fresh process; return its peak RSS (MiB) and wall time."""
-    code = ("import sys, json, resource, time, tempfile; from fieldeval.run import run_log;"
+    """Run one replay in a fresh process; return its peak RSS (MiB) and wall time.
+
+    Peak RSS is the child's VmHWM (/proc/self/status), which starts afresh at exec;
+    getrusage's ru_maxrss would carry over this parent's peak across the exec."""
+    code = ("import sys, json, time, tempfile; from fieldeval.run import run_log;"
             "t=time.perf_counter(); m=run_log(sys.argv[1], tempfile.mkdtemp());"
-            "print(json.dumps({'rss_mib': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss/1024,"
-            "'wall_s': time.perf_counter()-t, 'frames': m['performance']['frames']}))")
+            "hwm=[l for l in open('/proc/self/status') if l.startswith('VmHWM')][0].split()[1];"
+            "print(json.dumps({'rss_mib': int(hwm)/1024, 'wall_s': time.perf_counter()-t,"
+            "'frames': m['performance']['frames']}))")
     out = subprocess.run([sys.executable, "-c", code, str(log_path)], check=True, capture_output=True, text=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
