@@ -251,12 +251,14 @@ def broadcast_valves(valves: pd.DataFrame, t_start_ns: int, t_end_ns: int) -> pd
 
 def sprayed_volume_l(valves: pd.DataFrame, p_ref_pa: float, params: BoomParams | None = None,
                      controller: str = "df_cascaded", t_start_ns: int | None = None,
-                     t_end_ns: int | None = None, seed: int = 0, **controller_kw) -> dict:
+                     t_end_ns: int | None = None, seed: int = 0, series_step_s: float = 0.02,
+                     **controller_kw) -> dict:
     """Chemical volume of the valve sequence from the hydraulics: each open nozzle's flow at the
     simulated boom pressure (so pressure dips and surges when valves switch count), against
     broadcast spraying (all nozzles open over the same stretch, same controller).
 
-    Returns per_nozzle_l, target_l, broadcast_l, saving (1 - target / broadcast).
+    Returns per_nozzle_l, target_l, broadcast_l, saving (1 - target / broadcast), and flow:
+    the two runs' total flow every ``series_step_s`` (t_ns, pressure_pa, target_lpm, broadcast_lpm).
     """
     params = params or BoomParams()
     if valves is None or len(valves) == 0:
@@ -271,4 +273,14 @@ def sprayed_volume_l(valves: pd.DataFrame, p_ref_pa: float, params: BoomParams |
     broad = float(nozzle_volumes_l(bsim).sum())
     target = float(per.sum())
     return {"per_nozzle_l": per.tolist(), "target_l": target, "broadcast_l": broad,
-            "saving": 1.0 - target / broad if broad > 0 else math.nan}
+            "saving": 1.0 - target / broad if broad > 0 else math.nan,
+            "flow": _flow_series(sim, bsim, series_step_s)}
+
+
+def _flow_series(sim: pd.DataFrame, bsim: pd.DataFrame, step_s: float) -> pd.DataFrame:
+    """Total flow (l/min) of the targeted and the broadcast run every ``step_s`` (Zhou Fig 16)."""
+    cols = [c for c in sim.columns if isinstance(c, str) and c.startswith("flow_lpm_")]
+    k = max(1, int(round(step_s * NS / float(sim["t_ns"].iloc[1] - sim["t_ns"].iloc[0])))) if len(sim) > 1 else 1
+    return pd.DataFrame({"t_ns": sim["t_ns"].to_numpy()[::k], "pressure_pa": sim["pressure_pa"].to_numpy()[::k],
+                         "target_lpm": sim[cols].to_numpy(float).sum(axis=1)[::k],
+                         "broadcast_lpm": bsim[cols].to_numpy(float).sum(axis=1)[::k]})

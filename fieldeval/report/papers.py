@@ -75,6 +75,11 @@ def _table(path: Path) -> pd.DataFrame | None:
     return pd.read_parquet(path) if path.is_file() else None
 
 
+def m_hydraulic(metrics: dict) -> bool:
+    """Whether the run's chemical volume came from the hydraulics (else the orifice flow)."""
+    return str(metrics.get("chemical", {}).get("model", "")).startswith("hydraulics")
+
+
 def _summary_rows(paper: str, metrics: dict[str, dict]) -> list[dict]:
     ref = {c: PAPER_SUMMARY[paper].get(c) for c in SUMMARY_COLUMNS}
     return run_summary_rows(metrics) + [ref]
@@ -115,7 +120,9 @@ def zhou2021(out_dir: Path, logs: list[str] | None, runs_dir: Path, progress: bo
         dev = _table(run_dir / "tables" / "evaluate.plant_deviations.parquet")
         if dev is not None:
             devs[name] = {"d_u": dev["d_u_mm"].to_numpy(), "d_l": dev["d_l_mm"].to_numpy()}
-        flow = _table(run_dir / "tables" / "actuate.flow.parquet")
+        flow = _table(run_dir / "tables" / "control.flow.parquet")  # the model behind chemical.saving
+        if flow is None or m_hydraulic(runs[name][0]) is False:
+            flow = _table(run_dir / "tables" / "actuate.flow.parquet")
         if flow is not None:
             flows[name] = pd.DataFrame({"t_s": (flow["t_ns"] - flow["t_ns"].iloc[0]) / 1e9,
                                         "target_lpm": flow["target_lpm"], "broadcast_lpm": flow["broadcast_lpm"]})

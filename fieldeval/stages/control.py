@@ -46,7 +46,8 @@ def boom_params(cfg: dict) -> plant.BoomParams:
 
 @stage(version=1, sections=("pipeline", "rig", "actuate", "control"))
 def control(read: dict, schedule: dict, cfg) -> dict:
-    """``metrics``: the control section of metrics.json, plus the replay's hydraulic volume."""
+    """``metrics``: the control section of metrics.json with the replay's hydraulic volume;
+    ``flow``: the targeted and broadcast flow through the hydraulics over time (Fig 16)."""
     c = cfg["control"]
     if not c["enabled"]:
         return {"metrics": {"available": False, "reason": "[control].enabled = false"}}
@@ -56,9 +57,10 @@ def control(read: dict, schedule: dict, cfg) -> dict:
     metrics = replay.control_metrics(read.get("pressure"), read.get("valves"), p_ref, params,
                                      controllers=tuple(c["controllers"]), seed=seed)
     intervals = schedule["intervals"]
+    out: dict = {"metrics": metrics}
     if len(intervals):
-        metrics["replayed_volume"] = replay.sprayed_volume_l(
-            intervals_to_states(intervals, cfg["_n_nozzles"]), p_ref, params,
-            controller=c["volume_controller"], seed=seed)
-        metrics["replayed_volume"]["controller"] = c["volume_controller"]
-    return {"metrics": metrics}
+        volume = replay.sprayed_volume_l(intervals_to_states(intervals, cfg["_n_nozzles"]), p_ref, params,
+                                         controller=c["volume_controller"], seed=seed)
+        out["flow"] = volume.pop("flow")
+        metrics["replayed_volume"] = {**volume, "controller": c["volume_controller"]}
+    return out
