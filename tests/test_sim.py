@@ -119,9 +119,10 @@ def test_cli_list_and_simulate(tmp_path, capsys):
     args = parser.parse_args(["simulate", "--list"])
     assert args.func(args) == 0
     listed = capsys.readouterr().out.splitlines()
-    from fieldeval.sim.valve_bench import BENCH_SCENARIO
+    from fieldeval.sim import table4_bench, valve_bench
 
-    assert sorted(line.split()[0] for line in listed) == sorted([*SCENARIOS, BENCH_SCENARIO])
+    benches = [valve_bench.BENCH_SCENARIO, table4_bench.BENCH_SCENARIO]
+    assert sorted(line.split()[0] for line in listed) == sorted([*SCENARIOS, *benches])
     out = tmp_path / "cli.mcap"
     args = parser.parse_args(["simulate", "--scenario", "zhou2021_E2", "--out", str(out), "--length-factor", "0.1",
                               "--seed", "5"])

@@ -1,4 +1,5 @@
-"""``fieldeval valve fit`` and ``fieldeval valve simulate-bench`` (Zhou et al. 2021 Eq 4-5)."""
+"""``fieldeval valve fit`` / ``valve simulate-bench`` (Zhou et al. 2021 Eq 4-5) and
+``fieldeval boom identify`` (the boom hydraulics from a Table 4 experiment log, Nasir et al. 2023)."""
 
 from __future__ import annotations
 
@@ -38,6 +39,67 @@ def cmd_simulate_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def read_table4_log(path: str | Path) -> dict:
+    """pressure, pump, valves and (optional) flow tables of a Table 4 experiment log."""
+    import pandas as pd
+
+    from ..errors import FieldevalError
+    from ..logs import roles
+    from ..logs.reader import open_log
+    from ..sim.table4_bench import TOPIC_FLOW
+
+    with open_log(path) as log:
+        topics = log.topics()
+        for role in ("pressure", "pump", "valves"):
+            roles.require(log, None, role)
+        out = {"pressure": roles.read_pressure(log), "pump": roles.read_pump(log), "valves": roles.read_valves(log)}
+        if TOPIC_FLOW in topics:
+            t, q = [], []
+            for _, lt, msg in log.messages([TOPIC_FLOW]):
+                t.append(lt)
+                q.append(float(msg.data))
+            out["flow"] = pd.DataFrame({"t_ns": t, "flow_lpm": q})
+    if len(out["valves"]) == 0:
+        raise FieldevalError(f"{path}: no valve commands, so no steady states to identify")
+    return out
+
+
+def cmd_identify(args: argparse.Namespace) -> int:
+    from .identify import NASIR_TABLE4, identify_steady_state, steady_states
+
+    t = read_table4_log(args.log)
+    ss = steady_states(t["pressure"], t["pump"], t["valves"], t.get("flow"), min_hold_s=args.min_hold,
+                       tail_s=args.min_hold / 2)
+    cols = [c for c in ss.columns if c.startswith("open_") and c != "open_valves"]
+    rows = [{"states": tuple(int(r[c]) for c in cols), "pwm": float(r["pwm"]), "flow_lpm": float(r["flow_lpm"]),
+             "pressure_pa": float(r["pressure_pa"])} for _, r in ss.iterrows()]
+    params, report = identify_steady_state(rows)
+    paper = {tuple(r["states"]): r for r in NASIR_TABLE4}
+    print(f"{args.log}: {len(rows)} steady states (valve states held >= {args.min_hold:g} s)")
+    print(f"  {'open':>4} {'states':>11} {'PWM':>7} {'flow l/min':>10} {'psi':>6}   paper PWM / flow")
+    for r in rows:
+        ref = paper.get(r["states"])
+        ref_txt = f"{ref['pwm']:>5} / {ref['flow_lpm']:.3f}" if ref else "   -"
+        print(f"  {sum(r['states']):>4} {''.join(map(str, r['states'])):>11} {r['pwm']:7.1f} {r['flow_lpm']:10.3f} "
+              f"{r['pressure_pa'] / 6894.757:6.2f}   {ref_txt}")
+    print("identified: nozzle k (l/min per sqrt Pa) " + ", ".join(f"{k:.3e}" for k in report["nozzle_k_lpm_per_sqrt_pa"]))
+    print(f"  nozzle flow fit R^2 {report['nozzle_flow_r2']:.4f} (max rel err {report['nozzle_flow_max_rel_err']:.3%}); "
+          f"pump dead band {report['pump_dead_band_pwm']:.1f} PWM, free flow at PWM max "
+          f"{report['pump_free_flow_at_max_lpm']:.3f} l/min")
+    if args.json:
+        write_json(args.json, {"steady_states": rows, "report": report})
+        print(f"wrote {args.json}")
+    return 0
+
+
+def cmd_simulate_table4(args: argparse.Namespace) -> int:
+    from ..sim.table4_bench import simulate_table4_bench
+
+    simulate_table4_bench(args.out, seed=args.seed)
+    print(f"wrote {args.out}: Nasir Table 4 experiment, 5 valve combinations at 20 psi (seed {args.seed})")
+    return 0
+
+
 def add_subcommands(subparsers) -> None:
     valve = subparsers.add_parser("valve", help="solenoid valve response time: pulse experiment and its fit")
     vsub = valve.add_subparsers(dest="valve_command", metavar="VALVE_COMMAND")
@@ -61,3 +123,16 @@ def add_subcommands(subparsers) -> None:
     sim.add_argument("--pulses-per-trial", type=int, default=3)
     sim.add_argument("--rate-hz", type=float, default=2000.0, help="pressure sample rate (>= 1000)")
     sim.set_defaults(func=cmd_simulate_bench)
+
+    boom = subparsers.add_parser("boom", help="boom hydraulics: identify the pump and nozzles from a log")
+    bsub = boom.add_subparsers(dest="boom_command", metavar="BOOM_COMMAND")
+    boom.set_defaults(func=lambda _a: (boom.print_help(), 1)[1])
+    ident = bsub.add_parser("identify", help="steady states of a Table 4 experiment log -> nozzle and pump parameters")
+    ident.add_argument("log", metavar="LOG", help="log with /boom/pressure, /pump/command, /valves/command (+ /boom/flow)")
+    ident.add_argument("--min-hold", type=float, default=1.0, help="shortest valve state used as a steady state, s")
+    ident.add_argument("--json", metavar="OUT", help="also write the steady states and the identification as JSON")
+    ident.set_defaults(func=cmd_identify)
+    t4 = bsub.add_parser("simulate-table4", help="write a simulated Table 4 experiment log")
+    t4.add_argument("--out", required=True, metavar="FILE")
+    t4.add_argument("--seed", type=int, default=0)
+    t4.set_defaults(func=cmd_simulate_table4)

@@ -25,21 +25,24 @@ def add_subcommands(subparsers) -> None:
 
 
 def run_simulate(args: argparse.Namespace) -> int:
-    from . import SCENARIOS, simulate
-    from .valve_bench import BENCH_DESCRIPTION, BENCH_SCENARIO, simulate_valve_bench
+    from . import SCENARIOS, simulate, table4_bench, valve_bench
 
+    benches = {valve_bench.BENCH_SCENARIO: (valve_bench.BENCH_DESCRIPTION, valve_bench.simulate_valve_bench,
+                                            "fieldeval valve fit"),
+               table4_bench.BENCH_SCENARIO: (table4_bench.BENCH_DESCRIPTION, table4_bench.simulate_table4_bench,
+                                             "fieldeval boom identify")}
     if args.list:
-        described = {**{n: s.description for n, s in SCENARIOS.items()}, BENCH_SCENARIO: BENCH_DESCRIPTION}
+        described = {**{n: s.description for n, s in SCENARIOS.items()}, **{n: b[0] for n, b in benches.items()}}
         width = max(len(n) for n in described)
         for name in sorted(described):
             print(f"{name:<{width}}  {described[name]}")
         return 0
     if not args.scenario or not args.out:
         raise FieldevalError("simulate needs --scenario NAME and --out FILE (or --list)")
-    if args.scenario == BENCH_SCENARIO:
-        truth = simulate_valve_bench(args.out, 0 if args.seed is None else args.seed)
-        print(f"{args.out}: {BENCH_SCENARIO}: {truth['trial'].nunique()} trials, {len(truth)} pulses "
-              f"(fit it with `fieldeval valve fit {args.out}`)")
+    if args.scenario in benches:
+        _, write, next_step = benches[args.scenario]
+        write(args.out, 0 if args.seed is None else args.seed)
+        print(f"{args.out}: {args.scenario} (analyse it with `{next_step} {args.out}`)")
         return 0
     start = time.perf_counter()
     s = simulate(args.scenario, args.out, args.seed, length_factor=args.length_factor,
