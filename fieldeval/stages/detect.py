@@ -12,11 +12,13 @@ plugs in through :func:`make_detector`.
 from __future__ import annotations
 
 import itertools
+import sys
 from typing import Callable
 
 import cv2
 import numpy as np
 import pandas as pd
+from tqdm import tqdm
 
 from ..errors import FieldevalError
 from ..logs import roles
@@ -110,8 +112,17 @@ def make_detector(params: dict, scale: float = 1.0) -> Detector:
         return exg_otsu_detector(merge_distance_px=params["merge_distance_px"] * scale,
                                  min_area_px=max(1, int(round(params["min_area_px"] * scale * scale))),
                                  min_exg=params["min_exg"])
+    if params["detector"] == "exg-improved":
+        from ..detection.classical import exg_improved_detector, params_from
+
+        return exg_improved_detector(**params_from(params, scale))
+    if params["detector"] == "cnn":
+        # the network letterboxes whatever it is given: no pixel thresholds to scale
+        from ..detection.detectors import pipeline_cnn
+
+        return pipeline_cnn(params)
     raise FieldevalError(f"[detect].detector = {params['detector']!r} is not built in this version "
-                         "(available: 'exg-otsu')")
+                         "(available: 'exg-otsu', 'exg-improved', 'cnn')")
 
 
 def decode_frame(frame: roles.Frame, reduction: int) -> np.ndarray | None:
@@ -151,7 +162,9 @@ def detect(log, cfg) -> dict:
     reduction = decode_reduction_for(first, params)
     detector = make_detector(params, 1.0 / reduction)
     frame_rows, det_rows = [], []
-    for frame in itertools.chain([first] if first else [], frames_iter):
+    frames = itertools.chain([first] if first else [], frames_iter)
+    total = log.topics()[topic].message_count
+    for frame in tqdm(frames, total=total, unit="frame", desc="detect", leave=False, disable=not sys.stderr.isatty()):
         img = decode_frame(frame, reduction)
         if img is None:
             frame_rows.append((frame.index, frame.stamp_ns, frame.log_time_ns, 0, 0, "undecodable", 0))
