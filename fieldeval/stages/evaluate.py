@@ -115,15 +115,19 @@ def registration_quality(plants: pd.DataFrame, odo: pd.DataFrame, gt_plants: pd.
     return out
 
 
+def spray_accuracy(plants: pd.DataFrame, bands: pd.DataFrame, seed: int, n_boot: int) -> tuple[pd.DataFrame, dict]:
+    """Per-plant d_u / d_l of ``bands`` (Zhou Fig 4), their Table 1 statistics and the
+    correct-spray rate: ``(plant deviations, {"spray_deviation", "correct_spray"})``."""
+    dev = deviation.plant_deviations(plants, bands)
+    return dev, {"spray_deviation": stats.spray_deviation_metrics(dev, seed=seed, n_boot=n_boot),
+                 "correct_spray": stats.correct_spray(dev, deviation.stray_bands(plants, bands))}
+
+
 def onboard_truth(plants: pd.DataFrame, stains: pd.DataFrame, seed: int, n_boot: int) -> dict:
     """What the machine itself did in the field, from the surveyed stains of its recorded
     commands (Zhou measured these with a ruler): deviations and correct-spray rate."""
     bands = stains.assign(t_on_ns=0, t_off_ns=0)[["nozzle", "t_on_ns", "t_off_ns", "y_start_m", "y_end_m"]]
-    dev = deviation.plant_deviations(plants, bands)
-    d_u, d_l = dev["d_u_mm"].to_numpy(float), dev["d_l_mm"].to_numpy(float)
-    return {"spray_deviation": {k: stats.deviation_summary(v, seed=seed, n_boot=n_boot) for k, v in
-                                (("d_u_mm", d_u), ("d_l_mm", d_l), ("pooled_mm", np.concatenate([d_u, d_l])))},
-            "correct_spray": stats.correct_spray(dev, deviation.stray_bands(plants, bands))}
+    return spray_accuracy(plants, bands, seed, n_boot)[1]
 
 
 def data_quality(read: dict, detect: dict, register: dict) -> dict:
@@ -149,14 +153,10 @@ def evaluate(read: dict, detect: dict, localize: dict, register: dict, schedule:
     metrics: dict = {}
     out: dict = {}
     if "gt_plants" in read:
-        dev = deviation.plant_deviations(read["gt_plants"], footprint["bands"])
-        out["plant_deviations"] = dev
-        d_u, d_l = dev["d_u_mm"].to_numpy(float), dev["d_l_mm"].to_numpy(float)
-        summary = lambda v: stats.deviation_summary(v, seed=seed, n_boot=p["bootstrap_samples"])  # noqa: E731
-        metrics["spray_deviation"] = {"d_u_mm": summary(d_u), "d_l_mm": summary(d_l),
-                                      "pooled_mm": summary(np.concatenate([d_u, d_l])),
-                                      "pose_source": footprint["pose_source"]["source"]}
-        metrics["correct_spray"] = stats.correct_spray(dev, deviation.stray_bands(read["gt_plants"], footprint["bands"]))
+        out["plant_deviations"], accuracy = spray_accuracy(read["gt_plants"], footprint["bands"], seed,
+                                                           p["bootstrap_samples"])
+        metrics.update(accuracy)
+        metrics["spray_deviation"]["pose_source"] = footprint["pose_source"]["source"]
     else:
         reason = "the log has no ground-truth plant extents (role gt_plants)"
         metrics["spray_deviation"] = _unavailable(reason)
