@@ -21,6 +21,7 @@ SUBCOMMAND_MODULES = [
     "fieldeval.sim.cli",
     "fieldeval.hydraulics.cli",
     "fieldeval.spray.cli",
+    "fieldeval.detection.cli",
 ]
 
 

@@ -161,14 +161,39 @@ def load_pipeline(path: str | Path) -> dict[str, Any]:
         raise FieldevalError(f"{path}:{_line_of(text, ['rig', 'nozzle_x_m'])}: [rig].nozzle_x_m must be in "
                              f"increasing lateral order (nozzle 0 leftmost); got {cfg['rig']['nozzle_x_m']}")
     if cfg["detect"]["detector"] == "cnn":
-        raise FieldevalError(f"{path}: [detect].detector = 'cnn' is not built yet in this version of fieldeval "
-                             "(only 'exg-otsu'); see the project's issue on learned detection")
+        cfg["detect"].update(_resolve_model(path, text, cfg["detect"]))
     for section in ("schedule", "actuate"):
         if "valve_fit" in cfg[section]:
             cfg[section].update(_timing_from_fit(path, text, section, cfg[section].pop("valve_fit")))
     cfg["_source"] = str(path)
     cfg["_n_nozzles"] = n_nozzles
     return cfg
+
+
+def models_dir() -> Path:
+    """The repository's models/ folder (the committed detector model)."""
+    return Path(__file__).resolve().parent.parent / "models"
+
+
+def _resolve_model(pipeline: Path, text: str, detect: dict) -> dict[str, str]:
+    """``[detect].model`` of a ``cnn`` pipeline as an absolute path plus its sha256
+    (``model_sha256``), so the detect stage's cache key changes whenever the model file
+    does. A relative path is looked up next to the pipeline file, then under the shipped
+    pipelines/ folder, then in models/."""
+    from .pipeline import file_sha256
+
+    where = f"{pipeline}:{_line_of(text, ['detect', 'model']) or _line_of(text, ['detect'])}: [detect].model"
+    name = detect.get("model")
+    if not name:
+        raise FieldevalError(f"{where}: detector = 'cnn' needs model = \"FILE\" (a model made by "
+                             "`fieldeval detector train`, or an ONNX / TorchScript export)")
+    given = Path(name)
+    tries = [given] if given.is_absolute() else [pipeline.parent / given, pipelines_dir() / given,
+                                                 models_dir() / given.name]
+    found = next((t for t in tries if t.is_file()), None)
+    if found is None:
+        raise FieldevalError(f"{where}: model file {name!r} not found (looked at {', '.join(map(str, tries))})")
+    return {"model": str(found.resolve()), "model_sha256": file_sha256(found)}
 
 
 def _timing_from_fit(pipeline: Path, text: str, section: str, fit_file: str) -> dict[str, float]:

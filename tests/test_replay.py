@@ -93,10 +93,9 @@ def test_replay_against_simulator_truth(tmp_path, name):
     reg = m["registration"]
     assert reg["n_true_plants"] == len(truth)
     assert reg["n_true_missed"] == 0
-    if name.startswith("zhou"):  # grass among the tobacco fragments plain ExG boxes (Nasir log)
-        assert reg["n_true_split"] <= 0.05 * len(truth)
-        assert reg["mean_iou"] > 0.6
-        assert m["detection"]["recall"] >= 0.8
+    assert reg["n_true_split"] <= 0.05 * len(truth)
+    assert reg["mean_iou"] > 0.6
+    assert m["detection"]["recall"] >= 0.8
     assert m["footprint_check"]["mean_abs_edge_error_mm"] < 1.0
     assert m["correct_spray"]["rate"] >= 0.9
     assert 0.2 < m["chemical"]["saving"] < 0.9

@@ -1,7 +1,8 @@
 """reports/ must be what `fieldeval tables` makes from the committed sample logs today.
 
-Tables (Markdown, LaTeX, CSV, tables.json) are compared byte for byte; figures are
-regenerated too and must exist, but are not compared (they are drawn from the same tables,
+Tables (Markdown, LaTeX, CSV, tables.json) are compared byte for byte, except the
+detector frames/s of table5_fps (wall clock); figures are regenerated too and must exist,
+but are not compared (they are drawn from the same tables,
 and their pixels depend on the font stack). Regenerate with ``fieldeval tables``.
 """
 
@@ -15,6 +16,8 @@ from fieldeval.report.papers import PAPERS, build_paper_tables
 
 REPORTS = Path(__file__).resolve().parent.parent / "reports"
 TEXT = {".md", ".tex", ".csv", ".json"}
+#: wall-clock figures (detector frames/s): regenerated, not compared
+TIMING = {"table5_fps.md", "table5_fps.tex", "table5_fps.csv"}
 
 
 @pytest.mark.parametrize("paper", list(PAPERS))
@@ -25,6 +28,6 @@ def test_reports_are_current(tmp_path, paper):
     made = {p.name for p in fresh.iterdir() if p.is_file()}
     have = {p.name for p in committed.iterdir() if p.is_file()} if committed.is_dir() else set()
     assert made == have, f"reports/{paper} is stale (files differ): run `fieldeval tables`"
-    stale = [n for n in sorted(made) if Path(n).suffix in TEXT
+    stale = [n for n in sorted(made) if Path(n).suffix in TEXT and n not in TIMING
              and (fresh / n).read_bytes() != (committed / n).read_bytes()]
     assert not stale, f"reports/{paper} is stale ({', '.join(stale)}): run `fieldeval tables`"

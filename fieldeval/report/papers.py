@@ -163,6 +163,10 @@ def nasir2023(out_dir: Path, logs: list[str] | None, runs_dir: Path, progress: b
                                float_digits={"*": 3}).values())
     written += experiments.write_tables(out_dir)  # tables 4, 6, 7, fig 12 (and a tables.json we replace)
     tables.update(experiments.tables())
+    from ..detection.table5 import write_table5
+
+    tables["table5"], files = write_table5(_logs_for("nasir2023", logs), out_dir)  # Table 5 (+ table5_fps)
+    written += files
     written.append(write_tables_json(tables, out_dir / "tables.json"))
     return sorted(set(written))
 

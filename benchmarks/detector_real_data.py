@@ -1,0 +1,142 @@
+"""Real-data experiment (issue 3): the detectors on the ARAL tobacco photos, validated on
+whole scenes the detectors never saw.
+
+The 195 photos come from few scenes, photographed again and again. Scenes are found by
+feature matching (:mod:`fieldeval.detection.scenes`: ORB + RANSAC homography, >= 25
+inliers, connected components) and split into ``--folds`` folds (seeded, largest scenes
+first, balanced by "several plants in view"). For every fold, each detector is fitted on
+the other folds only: plain ExG + Otsu (Zhou Eq 1-3, its defaults; nothing to fit), the
+improved variant (its parameters chosen by F1 on a grid over the other folds), and the CNN
+(trained from scratch on the other folds, ``--minutes`` cap; its own validation split is
+again whole scenes). Predictions on the held-out fold are pooled over folds and scored
+once (P, R, F1 at each detector's operating point; mAP@50, mAP@50:95 with pycocotools).
+
+Usage: python benchmarks/detector_real_data.py [--data ../shared/data/aral-tobacco]
+       [--folds 3] [--minutes 30] [--epochs 300] [--only-fold K] [--out results.json]
+Long: about ``folds x minutes`` of CPU. Run it with ``nice``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+
+GRID = {"index": [0, 2], "open_px": [21, 27, 35], "close_px": [21, 31], "min_area_px": [2500, 5000],
+        "border_area_factor": [0.25, 1.0], "max_texture": [0, 120, 140, 160]}
+
+
+def tune_improved(train, section):
+    from fieldeval.detection.detectors import classical
+    from fieldeval.detection.evaluate import evaluate_detector
+
+    best = None
+    for vals in itertools.product(*GRID.values()):
+        p = dict(zip(GRID, vals))
+        r = evaluate_detector(classical("exg-improved", {**section, "exg_improved": p}), train, fps=False)
+        key = (r["f1"], r["map50"])
+        if best is None or key > best[0]:
+            best = (key, p)
+    return best[1], best[0]
+
+
+def score(samples, dets, conf):
+    from fieldeval.detection.metrics import coco_map, prf_at
+
+    m = coco_map(samples, dets)
+    p = prf_at(samples, dets, conf)
+    return {"precision": p["precision"], "recall": p["recall"], "f1": p["f1"], "map50": m["map50"],
+            "map50_95": m["map50_95"], "tp": p["tp"], "fp": p["fp"], "fn": p["fn"], "images": len(samples)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "aral-tobacco"))
+    ap.add_argument("--folds", type=int, default=3)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--minutes", type=float, default=30.0)
+    ap.add_argument("--epochs", type=int, default=300)
+    ap.add_argument("--only-fold", type=int, default=None)
+    ap.add_argument("--no-cnn", action="store_true")
+    ap.add_argument("--init", default="", help="start every fold's CNN from this model (e.g. models/nasir2023_sim.pt)")
+    ap.add_argument("--out", default="detector_real_data.json")
+    args = ap.parse_args()
+
+    import torch
+
+    from fieldeval.config import DEFAULTS
+    from fieldeval.detection.data import load_yolo_folder
+    from fieldeval.detection.detectors import classical
+    from fieldeval.detection.infer import GridCnnDetector
+    from fieldeval.detection.scenes import group_folds, scene_groups
+    from fieldeval.detection.train import TrainConfig, train
+
+    warnings.simplefilter("ignore")
+    samples, _ = load_yolo_folder(args.data, classes=["tobacco"])
+    groups = scene_groups(samples)
+    multi = np.array([len(s.boxes_px) > 1 for s in samples], int)
+    fold = group_folds(groups, args.folds, args.seed, multi)
+    section = dict(DEFAULTS["detect"])
+    report = {"data": args.data, "images": len(samples), "scenes": int(groups.max() + 1),
+              "folds": {int(k): [s.name for s, f in zip(samples, fold) if f == k] for k in range(args.folds)},
+              "per_fold": {}, "pooled": {}}
+    held: dict[str, list] = {}
+    for k in range(args.folds):
+        if args.only_fold is not None and k != args.only_fold:
+            continue
+        tr = [s for s, f in zip(samples, fold) if f != k]
+        te = [s for s, f in zip(samples, fold) if f == k]
+        res = {}
+        plain = classical("exg-otsu", section)
+        res["exg-otsu"] = (score(te, [plain.detect(s.image_bgr) for s in te], 0.0), {})
+        params, fit = tune_improved(tr, section)
+        imp = classical("exg-improved", {**section, "exg_improved": params})
+        res["exg-improved"] = (score(te, [imp.detect(s.image_bgr) for s in te], 0.0), {"params": params})
+        if not args.no_cnn:
+            model = Path(f"/tmp/aral_fold{k}.pt")
+            t0 = time.perf_counter()
+            header = train(tr, ["tobacco"], model, TrainConfig(epochs=args.epochs, minutes=args.minutes, seed=args.seed,
+                                                               patience_epochs=60, init_from=args.init),
+                           progress=False)
+            took = time.perf_counter() - t0
+            for size in (320, 416):
+                det = GridCnnDetector(model, input_size_px=size, threads=2)
+                d = [det.detect(s.image_bgr, confidence=0.001) for s in te]
+                res[f"cnn-{size}"] = (score(te, d, det.confidence),
+                                      {"train_minutes": round(took / 60, 1), "confidence": det.confidence,
+                                       "stop": header["training"]["stop"], "best_epoch": header["training"]["best_epoch"]})
+                held.setdefault(f"cnn-{size}", []).append((te, d, det.confidence))
+        held.setdefault("exg-otsu", []).append((te, [plain.detect(s.image_bgr) for s in te], 0.0))
+        held.setdefault("exg-improved", []).append((te, [imp.detect(s.image_bgr) for s in te], 0.0))
+        report["per_fold"][k] = {n: {**r, **extra} for n, (r, extra) in res.items()}
+        for n, (r, extra) in res.items():
+            print(f"fold {k} ({len(te)} images) {n:13s} P {r['precision']:.3f} R {r['recall']:.3f} F1 {r['f1']:.3f} "
+                  f"mAP@50 {r['map50']:.3f} mAP@50:95 {r['map50_95']:.3f} {extra}", flush=True)
+        torch.set_num_threads(2)
+    # pooled: every image scored by the detector fitted without its scene. F1 uses each
+    # fold's own operating point (the one its validation split chose)
+    for n, parts in held.items():
+        allsamp = [s for te, _, _ in parts for s in te]
+        alld = [d for _, ds, conf in parts for d in (x[x[:, 4] >= conf] if n.startswith("cnn") else x for x in ds)]
+        allmap = [d for _, ds, _ in parts for d in ds]
+        from fieldeval.detection.metrics import coco_map, prf_at
+        p = prf_at(allsamp, alld, 0.0)
+        m = coco_map(allsamp, allmap)
+        report["pooled"][n] = {"precision": p["precision"], "recall": p["recall"], "f1": p["f1"],
+                               "map50": m["map50"], "map50_95": m["map50_95"], "images": len(allsamp)}
+        print(f"pooled {n:13s} P {p['precision']:.3f} R {p['recall']:.3f} F1 {p['f1']:.3f} mAP@50 {m['map50']:.3f} "
+              f"mAP@50:95 {m['map50_95']:.3f} ({len(allsamp)} images)", flush=True)
+    Path(args.out).write_text(json.dumps(report, indent=1, default=float))
+    print(f"wrote {args.out}", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,154 @@
+"""Improved classical detector: ExG + Otsu (Zhou Eq 1-2) with the filters field practice
+uses to keep broad-leaved crops and drop thin grass weeds.
+
+Steps, on the image reduced to at most ``process_max_side_px``:
+1. Gaussian blur (``blur_px`` sigma) before the index: thin blades lose contrast, leaves keep it.
+2. ExG = 2G - R - B (Eq 1) or a variant (``index``), Otsu threshold with a floor (Eq 2).
+3. Morphological opening with a disc of ``open_px`` diameter, the width of a leaf:
+   anything narrower (grass blades, their tips) vanishes, leaves survive.
+4. Closing with a disc of ``close_px``: the leaves of one plant join into one blob.
+5. Connected components; area >= ``min_area_px`` (``border_area_factor`` times that for a
+   blob touching the image border, whose plant is cut off), solidity (area over convex
+   hull area) >= ``min_solidity`` (a rosette is compact, a grass clump ragged), broad-leaf
+   fraction (vegetation pixels of the blob that survived the opening) >= ``min_leaf_fraction``,
+   texture (mean absolute Laplacian of the grey image over the blob, at the processing
+   resolution) <= ``max_texture`` (grass mats are busy, leaf blades smooth).
+6. Boxes closer than ``merge_distance_px`` (centres, Eq 3) are merged.
+Score = blob area over the processed image area, so that bigger plants rank first (AP).
+Pixel parameters are at full resolution and scaled with the image.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from ..stages.detect import excess_green, merge_by_centre_distance
+
+#: Defaults chosen by F1 on all 195 ARAL tobacco photos (640 x 480, plants of 100-400 px;
+#: in-sample F1 0.92, see benchmarks/detector_real_data.py for scene-held-out figures);
+#: the nasir2023 pipeline sets its own for the simulator's smaller plants.
+DEFAULTS: dict[str, float] = {
+    "blur_px": 0.0,
+    "open_px": 27.0,
+    "close_px": 21.0,
+    "min_area_px": 2500.0,
+    "border_area_factor": 1.0,
+    "min_solidity": 0.0,
+    "merge_distance_px": 0.0,
+    "min_exg": 20.0,
+    "min_leaf_fraction": 0.0,
+    "max_texture": 140.0,
+    "index": 0.0,
+    "process_max_side_px": 320.0,
+}
+
+#: ``index``: 0 = ExG (Eq 1); 1 = ExG on chromatic coordinates r, g, b = R, G, B / (R+G+B),
+#: scaled to 0..255 (brightness-free: shadowed and pale leaves alike); 2 = green-red
+#: opponent axis -a* of CIELAB (pale blue-green tobacco leaves stay well apart from soil).
+INDEX_NAMES = {0: "exg", 1: "exg-chromatic", 2: "lab-a"}
+
+KEYS = tuple(DEFAULTS)
+
+
+def _disc(d_px: float) -> np.ndarray | None:
+    d = int(round(d_px))
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (d, d)) if d >= 2 else None
+
+
+def _index(img: np.ndarray, kind: int) -> np.ndarray:
+    """Vegetation index as uint8 (0 = soil side)."""
+    if kind == 0:
+        return excess_green(img)
+    if kind == 1:
+        f = img.astype(np.float32)
+        total = f.sum(axis=2) + 1.0
+        b, g, r = f[..., 0] / total, f[..., 1] / total, f[..., 2] / total
+        return np.clip((2 * g - r - b) * 255.0, 0, 255).astype(np.uint8)
+    if kind == 2:
+        a = cv2.cvtColor(img, cv2.COLOR_BGR2LAB)[..., 1].astype(np.int16)   # 128 = neutral, < 128 green
+        return np.clip((128 - a) * 4, 0, 255).astype(np.uint8)
+    raise ValueError(f"exg-improved: index must be 0, 1 or 2 ({INDEX_NAMES}), got {kind}")
+
+
+def exg_improved_detector(**params: float):
+    """Detector callable (see :mod:`fieldeval.stages.detect`) with the parameters of
+    :data:`DEFAULTS` (unknown names raise TypeError)."""
+    unknown = set(params) - set(DEFAULTS)
+    if unknown:
+        raise TypeError(f"unknown exg-improved parameter(s): {', '.join(sorted(unknown))}")
+    p = {**DEFAULTS, **params}
+
+    def detect(image_bgr: np.ndarray) -> np.ndarray:
+        h, w = image_bgr.shape[:2]
+        s = min(1.0, p["process_max_side_px"] / max(h, w)) if p["process_max_side_px"] > 0 else 1.0
+        img = image_bgr if s == 1.0 else cv2.resize(image_bgr, (max(1, round(w * s)), max(1, round(h * s))),
+                                                     interpolation=cv2.INTER_AREA)
+        sx, sy = img.shape[1] / w, img.shape[0] / h
+        if p["blur_px"] > 0:
+            img = cv2.GaussianBlur(img, (0, 0), p["blur_px"] * s)
+        exg = _index(img, int(p["index"]))
+        t_otsu, _ = cv2.threshold(exg, 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
+        _, mask = cv2.threshold(exg, max(t_otsu, p["min_exg"]), 255, cv2.THRESH_BINARY)
+        raw = mask
+        if (k := _disc(p["open_px"] * s)) is not None:
+            mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, k)
+        opened = mask
+        if (k := _disc(p["close_px"] * s)) is not None:
+            mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, k)
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+        if p["max_texture"] > 0:
+            gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+            texture = np.abs(cv2.Laplacian(gray, cv2.CV_16S, ksize=3))
+        hh, ww = mask.shape
+        rows = []
+        for i in range(1, n):
+            x, y, bw, bh, area = (int(v) for v in stats[i])
+            at_border = x == 0 or y == 0 or x + bw == ww or y + bh == hh
+            need = p["min_area_px"] * s * s * (p["border_area_factor"] if at_border else 1.0)
+            if area < need:
+                continue
+            if p["min_solidity"] > 0:
+                blob = (labels[y:y + bh, x:x + bw] == i).astype(np.uint8)
+                contours, _ = cv2.findContours(blob, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+                hull = cv2.contourArea(cv2.convexHull(np.vstack(contours)))
+                if area < p["min_solidity"] * max(hull, 1.0):
+                    continue
+            if p["min_leaf_fraction"] > 0:
+                # broad-leaf fraction: of the vegetation pixels inside the blob, the share that
+                # survived the leaf-sized opening (grass blades do not; tobacco leaves do)
+                blob = labels[y:y + bh, x:x + bw] == i
+                veg = np.count_nonzero(raw[y:y + bh, x:x + bw][blob])
+                broad = np.count_nonzero(opened[y:y + bh, x:x + bw][blob])
+                if broad < p["min_leaf_fraction"] * max(veg, 1):
+                    continue
+            if p["max_texture"] > 0:
+                # mean |Laplacian| of the grey image over the blob: a mat of grass blades is
+                # busy, a leaf blade is smooth
+                blob = labels[y:y + bh, x:x + bw] == i
+                if texture[y:y + bh, x:x + bw][blob].mean() > p["max_texture"]:
+                    continue
+            rows.append((x, y, x + bw, y + bh, area))
+        if not rows:
+            return np.zeros((0, 5))
+        boxes = np.array(rows, float)
+        if p["merge_distance_px"] > 0:
+            boxes = merge_by_centre_distance(boxes, p["merge_distance_px"] * s)
+        score = np.clip(boxes[:, 4] / float(hh * ww), 0.0, 1.0)
+        out = boxes[:, :4] / np.array([sx, sy, sx, sy])
+        return np.column_stack([out, score])
+
+    return detect
+
+
+def params_from(section: dict, scale: float = 1.0) -> dict[str, float]:
+    """The improved-variant parameters from a pipeline ``[detect]`` section (its table
+    ``[detect.exg_improved]``; missing keys take :data:`DEFAULTS`), pixel sizes times ``scale``."""
+    given = section.get("exg_improved") or {}
+    out = {}
+    for k in KEYS:
+        v = given.get(k, DEFAULTS[k])
+        if k.endswith("_px") and k != "process_max_side_px":
+            v = float(v) * (scale * scale if k == "min_area_px" else scale)
+        out[k] = float(v)
+    return out

@@ -1,0 +1,136 @@
+"""``fieldeval detector train`` and ``fieldeval detector eval``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+
+from ..errors import FieldevalError
+
+
+def add_subcommands(subparsers) -> None:
+    p = subparsers.add_parser("detector", help="train and evaluate plant detectors (Nasir Table 5)",
+                              description="Train the YOLO-style grid detector on CPU, or evaluate a detector "
+                                          "(a model file or a classical one) with P, R, F1, mAP@50, mAP@50:95, FPS.")
+    sub = p.add_subparsers(dest="detector_command", metavar="ACTION")
+
+    t = sub.add_parser("train", help="train a detector on a YOLO folder or on logs with ground-truth boxes",
+                       description="Train on DIR/images + DIR/labels (YOLO format) or on logs carrying per-frame "
+                                   "ground-truth boxes (e.g. the simulator's). A validation split (whole scenes, or "
+                                   "the last frames of each log) drives early stopping on mAP@50 and picks the "
+                                   "confidence that maximizes F1. Deterministic for a seed unless --minutes cuts it.")
+    t.add_argument("--data", nargs="+", required=True, help="a YOLO-format folder, or log files / folders of logs")
+    t.add_argument("--out", required=True, help="model file to write (.pt)")
+    t.add_argument("--minutes", type=float, default=30.0, help="wall-clock cap on training (default 30)")
+    t.add_argument("--epochs", type=int, default=300, help="epochs of the learning-rate schedule (default 300)")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--input-size", type=int, default=320, help="square network input in px, multiple of 32")
+    t.add_argument("--batch-size", type=int, default=16)
+    t.add_argument("--val-fraction", type=float, default=0.2, help="share of images held out for validation")
+    t.add_argument("--patience", type=int, default=60, help="epochs without a better validation mAP@50 before stopping")
+    t.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    t.add_argument("--classes", help="comma-separated class names (default: classes.txt / data.yaml, else ids)")
+    t.add_argument("--init", help="start from this fieldeval model (fine-tuning, e.g. from one trained on "
+                                  "simulated logs); default: from scratch")
+    t.add_argument("--every", type=int, default=1, help="logs: use every n-th frame")
+    t.add_argument("--quiet", action="store_true", help="no progress bar")
+    t.set_defaults(func=cmd_train)
+
+    e = sub.add_parser("eval", help="evaluate a detector: precision, recall, F1, mAP@50, mAP@50:95, fps",
+                       description="Run a detector over a YOLO folder or logs with ground-truth boxes and print "
+                                   "(and with --json write) precision, recall, F1 at the operating confidence, "
+                                   "mAP@50 and mAP@50:95 (pycocotools) and frames per second.")
+    what = e.add_mutually_exclusive_group(required=True)
+    what.add_argument("--model", help="fieldeval model (.pt), ONNX (.onnx) or TorchScript (.torchscript) file")
+    what.add_argument("--detector", choices=["exg-otsu", "exg-improved"], help="a classical detector")
+    e.add_argument("--data", nargs="+", required=True, help="a YOLO-format folder, or log files / folders of logs")
+    e.add_argument("--json", help="write the figures to this JSON file")
+    e.add_argument("--input-size", type=int, help="network input in px (default: the model's)")
+    e.add_argument("--confidence", type=float, help="operating confidence (default: the model's best-F1 one; "
+                                                    "0.25 for imported models)")
+    e.add_argument("--iou", type=float, default=0.5, help="IoU for a true positive in P/R/F1 (default 0.5)")
+    e.add_argument("--layout", default="auto", choices=["auto", "yolov5", "yolov8"],
+                   help="output layout of an imported model")
+    e.add_argument("--classes", help="comma-separated class names of an imported model")
+    e.add_argument("--threads", type=int, default=2, help="CPU threads for the network (default 2)")
+    e.add_argument("--pipeline", help="take the classical detector's parameters from this pipeline's [detect]")
+    e.add_argument("--every", type=int, default=1, help="logs: use every n-th frame")
+    e.add_argument("--no-fps", action="store_true", help="skip the timing pass")
+    e.set_defaults(func=cmd_eval)
+    p.set_defaults(func=lambda a: (p.print_help(), 1)[1])
+
+
+def _classes(text: str | None) -> list[str] | None:
+    if not text:
+        return None
+    names = [c.strip() for c in text.split(",") if c.strip()]
+    if not names:
+        raise FieldevalError("--classes: no class names given")
+    return names
+
+
+def _load(data: list[str], classes: list[str] | None, every: int):
+    from .data import load_data
+
+    if every < 1:
+        raise FieldevalError(f"--every must be >= 1, got {every}")
+    return load_data(data, classes=classes, every=every)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from .train import TrainConfig, train
+
+    if args.minutes <= 0 or args.epochs <= 0:
+        raise FieldevalError("--minutes and --epochs must be positive")
+    if not 0.0 <= args.val_fraction < 1.0:
+        raise FieldevalError(f"--val-fraction must be in [0, 1), got {args.val_fraction}")
+    samples, classes = _load(args.data, _classes(args.classes), args.every)
+    cfg = TrainConfig(input_size_px=args.input_size, epochs=args.epochs, minutes=args.minutes,
+                      batch_size=args.batch_size, val_fraction=args.val_fraction, seed=args.seed,
+                      threads=args.threads, patience_epochs=args.patience, init_from=args.init or "")
+    header = train(samples, classes, args.out, cfg, data_label=" ".join(args.data), progress=not args.quiet)
+    tr = header["training"]
+    print(f"{args.out}: classes {', '.join(header['classes'])}, input {header['input_size_px']} px, "
+          f"confidence {header['confidence']:.3f}; validation mAP@50 {tr['val_map50']:.3f}, F1 {tr['val_f1']:.3f} "
+          f"({tr['validation_images']} images, {tr['validation']}); {tr['stop']}, {tr['train_seconds'] / 60:.1f} min")
+    return 0
+
+
+def _fmt(v) -> str:
+    return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else (f"{v:.3f}" if isinstance(v, float) else str(v))
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from ..io import write_json
+    from .detectors import classical, load_model
+    from .evaluate import evaluate_detector
+
+    if args.detector:
+        section = None
+        if args.pipeline:
+            from ..config import load_pipeline, resolve_pipeline_path
+            section = load_pipeline(resolve_pipeline_path(args.pipeline))["detect"]
+        det = classical(args.detector, section)
+        name = args.detector
+    else:
+        det = load_model(args.model, input_size_px=args.input_size, confidence=args.confidence,
+                         threads=args.threads, layout=args.layout, classes=_classes(args.classes))
+        name = args.model
+    samples, classes = _load(args.data, None, args.every)
+    n_classes = max(len(classes), len(getattr(det, "classes", None) or []))
+    res = evaluate_detector(det, samples, n_classes=n_classes, iou=args.iou, fps=not args.no_fps)
+    res["detector"] = name
+    res["data"] = " ".join(args.data)
+    print(f"{name} on {res['data']} ({res['images']} images, {res['boxes']} boxes)")
+    print(f"  precision {_fmt(res['precision'])}  recall {_fmt(res['recall'])}  F1 {_fmt(res['f1'])}  "
+          f"(confidence {res['confidence']:.3f}, IoU {args.iou:g}; TP {res['tp']} FP {res['fp']} FN {res['fn']})")
+    size = f"{res['input_size_px']} px input" if res["input_size_px"] else "native resolution"
+    print(f"  mAP@50 {_fmt(res['map50'])}  mAP@50:95 {_fmt(res['map50_95'])}  "
+          f"fps {'n/a' if res['fps'] is None else format(res['fps'], '.1f')} ({size}, {res['threads']} thread(s), "
+          "single process)")
+    if args.json:
+        write_json(args.json, res)
+        print(f"  wrote {args.json}", file=sys.stderr)
+    return 0

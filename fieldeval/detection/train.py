@@ -1,0 +1,276 @@
+"""Training the grid detector on CPU: augmentation, EMA weights, early stopping on
+validation mAP@50, deterministic for a given seed and thread count.
+
+The schedule is fixed by ``epochs`` (warm-up, then cosine decay of the learning rate);
+``minutes`` is a wall-clock cap that stops training early (the best weights so far are
+kept). A run that hits the cap is therefore not reproducible bit for bit; one that ends by
+its epochs or by early stopping is. The validation split holds out whole scenes
+(:mod:`.scenes`) or, for logs, stretches of consecutive frames.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import random
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import FieldevalError
+from .augment import AugmentConfig, augment
+from .data import Sample, summary
+from .scenes import scene_groups, split_by_group
+
+
+@dataclass
+class TrainConfig:
+    input_size_px: int = 320
+    epochs: int = 300
+    minutes: float = 30.0
+    batch_size: int = 16
+    lr: float = 2e-3
+    weight_decay: float = 5e-4
+    warmup_epochs: float = 3.0
+    patience_epochs: int = 60
+    val_fraction: float = 0.2
+    seed: int = 0
+    threads: int = 2
+    n_anchors: int = 3
+    widths: tuple[int, ...] = (16, 32, 64, 128, 256)
+    blocks: tuple[int, ...] = (0, 1, 1, 1, 1)
+    sppf: bool = True
+    ema_decay: float = 0.999
+    close_mosaic_epochs: int = 15  # the last epochs train on whole single images (YOLOv8's close_mosaic)
+    nms_iou: float = 0.45
+    init_from: str = ""            # a fieldeval model file to start from (fine-tuning); "" = from scratch
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+
+
+def seed_everything(seed: int, threads: int) -> None:
+    import torch
+
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+    torch.set_num_threads(threads)
+    torch.use_deterministic_algorithms(True)
+
+
+def validation_split(samples: list[Sample], fraction: float, seed: int, *, blocks_per_log: int = 10
+                     ) -> tuple[list[int], list[int], str]:
+    """``(train, validation, how)`` indices. Logs: every log is cut into ``blocks_per_log``
+    stretches of consecutive frames and a seeded ``fraction`` of the stretches is held out
+    (neighbouring video frames overlap; whole stretches keep that overlap small). Images:
+    whole scenes (:func:`.scenes.scene_groups`), seeded."""
+    if fraction <= 0:
+        return list(range(len(samples))), [], "none"
+    if all(s.group for s in samples):
+        rng = np.random.default_rng(seed)
+        train, val = [], []
+        for g in dict.fromkeys(s.group for s in samples):
+            idx = np.array([i for i, s in enumerate(samples) if s.group == g])
+            parts = np.array_split(idx, min(blocks_per_log, len(idx)))
+            held = set(rng.choice(len(parts), max(1, int(round(fraction * len(parts)))), replace=False).tolist())
+            for k, part in enumerate(parts):
+                (val if k in held else train).extend(part.tolist())
+        return sorted(train), sorted(val), f"{blocks_per_log} stretches of frames per log, {fraction:.0%} held out"
+    groups = scene_groups(samples)
+    keep, held = split_by_group(groups, fraction, seed)
+    if len(held) == 0:
+        keep, held = split_by_group(groups, fraction, seed, max_group_share=math.inf)
+    return keep.tolist(), held.tolist(), f"whole scenes ({len(set(groups[held]))} of {groups.max() + 1})"
+
+
+def _batch(pool, indices, size, rng, cfg):
+    import torch
+
+    images, targets = [], []
+    for j, i in enumerate(indices):
+        img, boxes, classes = augment(pool, int(i), size, rng, cfg)
+        images.append(img[:, :, ::-1].transpose(2, 0, 1))
+        if len(boxes):
+            cxcy = (boxes[:, :2] + boxes[:, 2:]) / 2
+            wh = boxes[:, 2:] - boxes[:, :2]
+            targets.append(np.column_stack([np.full(len(boxes), j), classes, cxcy, wh]))
+    x = torch.from_numpy(np.ascontiguousarray(np.stack(images))).float().div_(255.0)
+    t = torch.from_numpy(np.concatenate(targets)).float() if targets else torch.zeros(0, 6)
+    return x, t
+
+
+def predict(model, samples: list[Sample], size: int, confidence: float = 0.001, nms_iou: float = 0.45
+            ) -> list[np.ndarray]:
+    """Detections ``(n, 6)`` of a (training-time) model on samples, no augmentation."""
+    import torch
+
+    from .infer import postprocess, to_blob
+    from .model import decode
+
+    out = []
+    model.eval()
+    with torch.inference_mode():
+        for s in samples:
+            blob, lb = to_blob(s.image_bgr, size)
+            p = decode(model(torch.from_numpy(blob)), model.anchors, model.arch["stride"], model.n_classes)[0].numpy()
+            out.append(postprocess(p[:, :4], p[:, 5:], lb, s.width_px, s.height_px, confidence=confidence,
+                                   nms_iou=nms_iou))
+    return out
+
+
+def _init_from(model, path: str | Path) -> dict:
+    """Copy the tensors of a model file whose names and shapes match (a model trained on
+    other data, e.g. the simulator's frames: the only kind of pretraining that needs no
+    download)."""
+    from ..pipeline import file_sha256
+    from .checkpoint import load_checkpoint
+
+    _, state = load_checkpoint(path)
+    own = model.state_dict()
+    match = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
+    model.load_state_dict({**own, **match})
+    return {"file": Path(path).name, "sha256": file_sha256(Path(path)), "tensors_loaded": len(match),
+            "tensors": len(own)}
+
+
+def _param_groups(model, weight_decay: float):
+    decay, no_decay = [], []
+    for name, p in model.named_parameters():
+        (decay if p.ndim == 4 else no_decay).append(p)
+    return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+
+
+def train(samples: list[Sample], classes: list[str], out_path: str | Path, cfg: TrainConfig = TrainConfig(), *,
+          val_samples: list[Sample] | None = None, data_label: str = "", progress: bool = True,
+          log=None) -> dict:
+    """Train, keep the best EMA weights by validation mAP@50, pick the confidence that
+    maximizes validation F1, write the model file; returns its header."""
+    import torch
+
+    from .anchors import kmeans_anchors
+    from .checkpoint import half_rounded, save_checkpoint
+    from .loss import GridLoss
+    from .metrics import best_f1_confidence, coco_map
+    from .model import GridDetector, default_arch
+
+    if cfg.input_size_px % 32:
+        raise FieldevalError(f"input size {cfg.input_size_px} px must be a multiple of 32")
+    if not samples:
+        raise FieldevalError("no training images")
+    seed_everything(cfg.seed, cfg.threads)
+    rng = np.random.default_rng(cfg.seed)
+    if val_samples is None:
+        tr_idx, va_idx, how = validation_split(samples, cfg.val_fraction, cfg.seed)
+        train_set = [samples[i] for i in tr_idx]
+        val_set = [samples[i] for i in va_idx]
+    else:
+        train_set, val_set, how = samples, val_samples, "given"
+    if not val_set:
+        val_set, how = train_set, "training set (nothing could be held out)"
+    say = log or (lambda m: print(m, file=sys.stderr, flush=True))
+    say(f"train: {summary(train_set)}; validation ({how}): {summary(val_set)}")
+
+    size = cfg.input_size_px
+    # anchors: k-means on the boxes as the letterbox fits them into the input
+    wh = np.concatenate([(s.boxes_px[:, 2:] - s.boxes_px[:, :2]) * size / max(s.width_px, s.height_px)
+                         for s in train_set if len(s.boxes_px)] or [np.zeros((0, 2))])
+    anchors = kmeans_anchors(wh, cfg.n_anchors, cfg.seed)
+    arch = default_arch(len(classes), anchors.round(2).tolist(), size, cfg.widths, cfg.blocks, cfg.sppf)
+    model = GridDetector(arch)
+    init_note = None
+    if cfg.init_from:
+        init_note = _init_from(model, cfg.init_from)
+        say(f"train: starting from {cfg.init_from} ({init_note['tensors_loaded']} of {init_note['tensors']} tensors)")
+    ema = copy.deepcopy(model).eval()
+    for p in ema.parameters():
+        p.requires_grad_(False)
+    loss_fn = GridLoss(arch["anchors_px"], arch["stride"], len(classes))
+    opt = torch.optim.AdamW(_param_groups(model, cfg.weight_decay), lr=cfg.lr, betas=(0.9, 0.999))
+
+    n_batches = max(1, len(train_set) // cfg.batch_size)
+    total = cfg.epochs * n_batches
+    warm = max(1, int(cfg.warmup_epochs * n_batches))
+
+    def lr_at(it: int) -> float:
+        if it < warm:
+            return cfg.lr * (it + 1) / warm
+        q = (it - warm) / max(1, total - warm)
+        return cfg.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * q)))
+
+    best = {"map50": -1.0, "map50_95": -1.0, "epoch": -1}
+    best_state = copy.deepcopy(ema.state_dict())
+    t0 = time.perf_counter()
+    stop_reason = "epochs"
+    updates = 0
+    history: list[list[float]] = []
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=total, desc="detector train", unit="batch", file=sys.stderr, dynamic_ncols=True)
+    aug_last = AugmentConfig(**{**asdict(cfg.augment), "mosaic": 0.0})
+    for epoch in range(cfg.epochs):
+        model.train()
+        aug = cfg.augment if epoch < cfg.epochs - cfg.close_mosaic_epochs else aug_last
+        order = rng.permutation(len(train_set))
+        for b in range(n_batches):
+            it = epoch * n_batches + b
+            for g in opt.param_groups:
+                g["lr"] = lr_at(it)
+            idx = order[b * cfg.batch_size:(b + 1) * cfg.batch_size]
+            if len(idx) < cfg.batch_size:          # small sets: fill the batch by wrapping around
+                idx = np.resize(order, cfg.batch_size)
+            x, t = _batch(train_set, idx, size, rng, aug)
+            loss, parts = loss_fn(model(x), t)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+            opt.step()
+            updates += 1
+            d = cfg.ema_decay * (1 - math.exp(-updates / 100))
+            with torch.no_grad():
+                for e, m in zip(ema.state_dict().values(), model.state_dict().values()):
+                    if e.dtype.is_floating_point:
+                        e.mul_(d).add_(m.detach(), alpha=1 - d)
+                    else:
+                        e.copy_(m)
+            if bar:
+                bar.update(1)
+                bar.set_postfix(loss=f"{float(loss.detach()):.3f}", map50=f"{max(best['map50'], 0):.3f}", refresh=False)
+        dets = predict(ema, val_set, size, nms_iou=cfg.nms_iou)
+        m = coco_map(val_set, dets, n_classes=len(classes))
+        history.append([epoch + 1, round(float(loss.detach()), 4), round(m["map50"], 4), round(m["map50_95"], 4)])
+        if (m["map50"], m["map50_95"]) > (best["map50"], best["map50_95"]):
+            best = {**m, "epoch": epoch}
+            best_state = copy.deepcopy(ema.state_dict())
+        if epoch - best["epoch"] >= cfg.patience_epochs:
+            stop_reason = f"early stop (no better validation mAP@50 for {cfg.patience_epochs} epochs)"
+            break
+        if time.perf_counter() - t0 > cfg.minutes * 60:
+            stop_reason = f"time cap ({cfg.minutes} min)"
+            break
+    if bar:
+        bar.close()
+    elapsed = time.perf_counter() - t0
+    best_state = half_rounded(best_state)          # the weights as the file will hold them
+    ema.load_state_dict(best_state)
+    dets = predict(ema, val_set, size, nms_iou=cfg.nms_iou)
+    conf, f1 = best_f1_confidence(val_set, dets, n_classes=len(classes), floor=0.001)
+    header = {
+        "arch": arch, "classes": list(classes), "input_size_px": size, "confidence": round(conf, 6),
+        "nms_iou": cfg.nms_iou,
+        "training": {
+            "data": data_label, "init_from": init_note, "seed": cfg.seed, "threads": cfg.threads, "epochs_run": epoch + 1,
+            "best_epoch": best["epoch"] + 1, "stop": stop_reason, "train_images": len(train_set),
+            "validation_images": len(val_set), "validation": how, "val_map50": best["map50"],
+            "val_map50_95": best["map50_95"], "val_f1": f1, "train_seconds": round(elapsed, 1),
+            "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items() if k != "augment"},
+            "history_epoch_loss_map50_map50_95": history,
+            "augment": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg.augment).items()},
+        },
+    }
+    save_checkpoint(out_path, best_state, header)
+    say(f"train: {stop_reason} after {epoch + 1} epochs in {elapsed / 60:.1f} min; best epoch {best['epoch'] + 1}: "
+        f"val mAP@50 {best['map50']:.3f}, mAP@50:95 {best['map50_95']:.3f}, F1 {f1:.3f} at confidence {conf:.3f}")
+    return header

@@ -1,0 +1,80 @@
+"""The improved classical detector: it keeps broad-leaved plants and drops thin grass that
+plain ExG + Otsu (Zhou Eq 1-3) reports; pipeline selection of the variants."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from fieldeval.detection.classical import DEFAULTS, exg_improved_detector, params_from
+from fieldeval.evaluation.detection import box_iou
+from fieldeval.stages.detect import exg_otsu_detector, make_detector
+
+
+def field_image(seed: int = 0, border_plant: bool = False):
+    """640 x 480 soil with one rosette (four 45 x 25 px leaves around a centre, extent
+    [230, 410] x [150, 330]) and 40 grass blades 2 px wide and 30-80 px long."""
+    rng = np.random.default_rng(seed)
+    img = np.empty((480, 640, 3), np.uint8)
+    img[:] = (70, 100, 140)
+    img = cv2.add(img, rng.integers(0, 20, img.shape, dtype=np.uint8))
+    for k in range(40):
+        x, y = int(rng.integers(0, 640)), int(rng.integers(0, 480))
+        a = rng.uniform(0, np.pi)
+        length = rng.uniform(30, 80)
+        cv2.line(img, (x, y), (int(x + length * np.cos(a)), int(y + length * np.sin(a))), (40, 150, 60), 2)
+    for ang in (0, 90, 180, 270):
+        dx, dy = 45 * np.cos(np.radians(ang)), 45 * np.sin(np.radians(ang))
+        cv2.ellipse(img, (int(320 + dx), int(240 + dy)), (45, 25), ang, 0, 360, (60, 200, 90), -1)
+    truth = [[230, 150, 411, 331]]
+    if border_plant:   # a plant cut by the left border: a 30 x 60 px visible part
+        cv2.ellipse(img, (0, 400), (30, 30), 0, 0, 360, (60, 200, 90), -1)
+        truth.append([0, 370, 31, 431])
+    return img, np.array(truth, float)
+
+
+def test_plain_exg_fires_on_grass_the_improved_variant_does_not():
+    img, truth = field_image()
+    plain = exg_otsu_detector(merge_distance_px=30, min_area_px=40, min_exg=20)(img)
+    assert len(plain) > 5                                  # the blades come out as plants
+    better = exg_improved_detector(open_px=21, close_px=21, min_area_px=4000)(img)
+    assert len(better) == 1
+    assert box_iou(better[:, :4], truth)[0, 0] > 0.9
+
+
+def test_border_area_factor_keeps_cut_plants():
+    img, truth = field_image(1, border_plant=True)
+    strict = exg_improved_detector(open_px=21, close_px=21, min_area_px=4000)(img)
+    assert len(strict) == 1                                # the cut plant (~1400 px) is too small
+    lenient = exg_improved_detector(open_px=21, close_px=21, min_area_px=4000, border_area_factor=0.25)(img)
+    assert len(lenient) == 2
+    iou = box_iou(lenient[:, :4], truth)
+    assert iou.max(axis=0).min() > 0.8
+
+
+def test_solidity_rejects_a_ragged_clump():
+    img = np.full((240, 320, 3), (70, 100, 140), np.uint8)
+    cv2.circle(img, (80, 120), 40, (60, 200, 90), -1)        # compact: solidity ~1
+    for k in range(3):                                       # a 6-ray star of strokes: solidity ~0.4
+        a = k * np.pi / 8
+        cv2.line(img, (240 - int(50 * np.cos(a)), 120 - int(50 * np.sin(a))),
+                 (240 + int(50 * np.cos(a)), 120 + int(50 * np.sin(a))), (60, 200, 90), 9)
+    p = dict(open_px=7, close_px=0, min_area_px=500, process_max_side_px=0)
+    assert len(exg_improved_detector(**p)(img)) == 2
+    out = exg_improved_detector(**p, min_solidity=0.7)(img)
+    assert len(out) == 1 and out[0, 2] < 160
+
+
+def test_pipeline_selects_the_variant_and_scales_pixels():
+    params = {"detector": "exg-improved", "exg_improved": {"open_px": 21, "close_px": 21, "min_area_px": 4000}}
+    img, truth = field_image()
+    full = make_detector(params, 1.0)(img)
+    half_img = cv2.resize(img, (320, 240), interpolation=cv2.INTER_AREA)
+    half = make_detector(params, 0.5)(half_img)
+    assert len(full) == len(half) == 1
+    np.testing.assert_allclose(half[0, :4] * 2, full[0, :4], atol=4)
+    p = params_from(params, 0.5)
+    assert p["open_px"] == 10.5 and p["min_area_px"] == 1000 and p["min_exg"] == DEFAULTS["min_exg"]
+    with pytest.raises(TypeError, match="unknown exg-improved parameter"):
+        exg_improved_detector(opening=3)
