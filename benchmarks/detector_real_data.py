@@ -31,21 +31,34 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 
 GRID = {"index": [0, 2], "open_px": [21, 27, 35], "close_px": [21, 31], "min_area_px": [2500, 5000],
-        "border_area_factor": [0.25, 1.0], "max_texture": [0, 120, 140, 160]}
+        "border_area_factor": [0.25, 1.0], "max_texture": [0, 120, 140, 160], "merge_gap_px": [0, 30]}
 
 
-def tune_improved(train, section):
+def improved_grid_counts(samples, section):
+    """Every grid point of the improved variant run once over all images: per grid point the
+    detections and the per-image (tp, fp, fn), so that tuning on any set of images is a sum."""
     from fieldeval.detection.detectors import classical
-    from fieldeval.detection.evaluate import evaluate_detector
+    from fieldeval.detection.metrics import prf_at
 
-    best = None
+    out = []
     for vals in itertools.product(*GRID.values()):
         p = dict(zip(GRID, vals))
-        r = evaluate_detector(classical("exg-improved", {**section, "exg_improved": p}), train, fps=False)
-        key = (r["f1"], r["map50"])
-        if best is None or key > best[0]:
-            best = (key, p)
-    return best[1], best[0]
+        det = classical("exg-improved", {**section, "exg_improved": p})
+        dets = [det.detect(s.image_bgr) for s in samples]
+        counts = np.array([[prf_at([s], [d], 0.0)[k] for k in ("tp", "fp", "fn")] for s, d in zip(samples, dets)])
+        out.append((p, dets, counts))
+    return out
+
+
+def tune_improved(grid, train_idx):
+    """The grid point with the best F1 on the training images (ties: the first in grid order)."""
+    best = None
+    for p, dets, counts in grid:
+        tp, fp, fn = counts[train_idx].sum(0)
+        f1 = 2 * tp / max(2 * tp + fp + fn, 1)
+        if best is None or f1 > best[0]:
+            best = (f1, p, dets)
+    return best
 
 
 def score(samples, dets, conf):
@@ -67,16 +80,23 @@ def main() -> None:
     ap.add_argument("--only-fold", type=int, default=None)
     ap.add_argument("--no-cnn", action="store_true")
     ap.add_argument("--init", default="", help="start every fold's CNN from this model (e.g. models/nasir2023_sim.pt)")
+    ap.add_argument("--extra-data", nargs="*", default=[], help="logs with per-frame boxes (simulated) added to "
+                                                                "every fold's CNN training part")
+    ap.add_argument("--extra-every", type=int, default=4, help="use every n-th frame of --extra-data")
+    ap.add_argument("--extra-zoom", type=int, default=1, help="cut every extra frame into N x N tiles, each "
+                                                              "enlarged to the frame size (small simulated plants)")
+    ap.add_argument("--augment", default="", help="augmentation overrides, e.g. translate=0.3,min_visible=0.1")
     ap.add_argument("--out", default="detector_real_data.json")
     args = ap.parse_args()
 
     import torch
 
     from fieldeval.config import DEFAULTS
-    from fieldeval.detection.data import load_yolo_folder
+    from fieldeval.detection.data import load_data, load_yolo_folder, zoom_tiles
     from fieldeval.detection.detectors import classical
     from fieldeval.detection.infer import GridCnnDetector
     from fieldeval.detection.scenes import group_folds, scene_groups
+    from fieldeval.detection.augment import AugmentConfig
     from fieldeval.detection.train import TrainConfig, train
 
     warnings.simplefilter("ignore")
@@ -89,6 +109,14 @@ def main() -> None:
               "folds": {int(k): [s.name for s, f in zip(samples, fold) if f == k] for k in range(args.folds)},
               "per_fold": {}, "pooled": {}}
     held: dict[str, list] = {}
+    extra = None
+    if args.extra_data:
+        extra = zoom_tiles(load_data(args.extra_data, classes=["tobacco"], every=args.extra_every)[0], args.extra_zoom)
+        extra = [s for s in extra if len(s.boxes_px)]
+    t0 = time.perf_counter()
+    grid = improved_grid_counts(samples, section)
+    print(f"exg-improved grid: {len(grid)} parameter sets over {len(samples)} images in "
+          f"{time.perf_counter() - t0:.0f} s", flush=True)
     for k in range(args.folds):
         if args.only_fold is not None and k != args.only_fold:
             continue
@@ -97,15 +125,17 @@ def main() -> None:
         res = {}
         plain = classical("exg-otsu", section)
         res["exg-otsu"] = (score(te, [plain.detect(s.image_bgr) for s in te], 0.0), {})
-        params, fit = tune_improved(tr, section)
-        imp = classical("exg-improved", {**section, "exg_improved": params})
-        res["exg-improved"] = (score(te, [imp.detect(s.image_bgr) for s in te], 0.0), {"params": params})
+        te_idx = np.flatnonzero(fold == k)
+        fit, params, imp_dets = tune_improved(grid, np.flatnonzero(fold != k))
+        imp_te = [imp_dets[i] for i in te_idx]
+        res["exg-improved"] = (score(te, imp_te, 0.0), {"params": params, "train_f1": round(float(fit), 4)})
         if not args.no_cnn:
-            model = Path(f"/tmp/aral_fold{k}.pt")
+            model = Path(args.out).with_suffix(f".fold{k}.pt")
             t0 = time.perf_counter()
-            header = train(tr, ["tobacco"], model, TrainConfig(epochs=args.epochs, minutes=args.minutes, seed=args.seed,
-                                                               patience_epochs=60, init_from=args.init),
-                           progress=False)
+            over = {kv.split("=")[0]: float(kv.split("=")[1]) for kv in args.augment.split(",") if kv}
+            cfg = TrainConfig(epochs=args.epochs, minutes=args.minutes, seed=args.seed, patience_epochs=60,
+                              init_from=args.init, augment=AugmentConfig(**over))
+            header = train(tr, ["tobacco"], model, cfg, extra_train=extra, progress=False)
             took = time.perf_counter() - t0
             for size in (320, 416):
                 det = GridCnnDetector(model, input_size_px=size, threads=2)
@@ -115,7 +145,7 @@ def main() -> None:
                                        "stop": header["training"]["stop"], "best_epoch": header["training"]["best_epoch"]})
                 held.setdefault(f"cnn-{size}", []).append((te, d, det.confidence))
         held.setdefault("exg-otsu", []).append((te, [plain.detect(s.image_bgr) for s in te], 0.0))
-        held.setdefault("exg-improved", []).append((te, [imp.detect(s.image_bgr) for s in te], 0.0))
+        held.setdefault("exg-improved", []).append((te, imp_te, 0.0))
         report["per_fold"][k] = {n: {**r, **extra} for n, (r, extra) in res.items()}
         for n, (r, extra) in res.items():
             print(f"fold {k} ({len(te)} images) {n:13s} P {r['precision']:.3f} R {r['recall']:.3f} F1 {r['f1']:.3f} "

@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from fieldeval.detection.classical import DEFAULTS, exg_improved_detector, params_from
+from fieldeval.detection.classical import DEFAULTS, exg_improved_detector, merge_within_gap, params_from
 from fieldeval.evaluation.detection import box_iou
 from fieldeval.stages.detect import exg_otsu_detector, make_detector
 
@@ -51,6 +51,22 @@ def test_border_area_factor_keeps_cut_plants():
     assert len(lenient) == 2
     iou = box_iou(lenient[:, :4], truth)
     assert iou.max(axis=0).min() > 0.8
+
+
+def test_gap_merge_joins_the_leaves_of_one_plant_but_not_plants_cut_by_the_border():
+    boxes = np.array([[100, 100, 150, 150, 10], [160, 110, 200, 140, 5],    # 10 px apart
+                      [0, 120, 90, 160, 7]], float)                          # at the border, 10 px away
+    out = merge_within_gap(boxes, 20, 640, 480)
+    assert out.tolist() == [[100, 100, 200, 150, 15], [0, 120, 90, 160, 7]]
+    assert len(merge_within_gap(boxes, 5, 640, 480)) == 3
+    # a plant split in two leaves 12 px apart comes out as one box
+    img = np.full((480, 640, 3), (70, 100, 140), np.uint8)
+    cv2.ellipse(img, (290, 240), (40, 22), 0, 0, 360, (60, 200, 90), -1)
+    cv2.ellipse(img, (382, 240), (40, 22), 0, 0, 360, (60, 200, 90), -1)
+    p = dict(open_px=9, close_px=0, min_area_px=1000, max_texture=0)
+    assert len(exg_improved_detector(**p)(img)) == 2
+    one = exg_improved_detector(**p, merge_gap_px=20)(img)
+    assert len(one) == 1 and box_iou(one[:, :4], np.array([[250, 218, 423, 263]], float))[0, 0] > 0.9
 
 
 def test_solidity_rejects_a_ragged_clump():

@@ -55,6 +55,17 @@ def test_held_out_parts_and_folds_are_whole_groups():
     assert sizes.max() - sizes.min() <= 8
 
 
+def test_groups_showing_a_rare_condition_go_to_different_folds():
+    # three groups show several plants at all (group 1 in half of its images): one per fold
+    groups = np.repeat(np.arange(8), [30, 6, 20, 10, 9, 8, 1, 2])
+    strata = np.zeros(len(groups), int)
+    strata[groups == 2] = 1
+    strata[np.flatnonzero(groups == 1)[:3]] = 1
+    strata[groups == 6] = 1
+    folds = group_folds(groups, 3, seed=0, strata=strata)
+    assert sorted(folds[groups == g][0] for g in (1, 2, 6)) == [0, 1, 2]
+
+
 def test_log_frames_are_held_out_in_stretches():
     samples = [img_sample(np.zeros((4, 4, 3), np.uint8), f"{g}#{i}", group=g) for g in ("a.mcap", "b.mcap")
                for i in range(50)]

@@ -13,7 +13,10 @@ Steps, on the image reduced to at most ``process_max_side_px``:
    fraction (vegetation pixels of the blob that survived the opening) >= ``min_leaf_fraction``,
    texture (mean absolute Laplacian of the grey image over the blob, at the processing
    resolution) <= ``max_texture`` (grass mats are busy, leaf blades smooth).
-6. Boxes closer than ``merge_distance_px`` (centres, Eq 3) are merged.
+6. Boxes closer than ``merge_distance_px`` (centres, Eq 3) are merged; boxes whose edges
+   come within ``merge_gap_px`` of each other are merged too (the leaves of one plant that
+   the closing left apart), except boxes touching the image border: those are plants cut
+   by the border, neighbours of the one in view rather than parts of it.
 Score = blob area over the processed image area, so that bigger plants rank first (AP).
 Pixel parameters are at full resolution and scaled with the image.
 """
@@ -36,6 +39,7 @@ DEFAULTS: dict[str, float] = {
     "border_area_factor": 1.0,
     "min_solidity": 0.0,
     "merge_distance_px": 0.0,
+    "merge_gap_px": 0.0,
     "min_exg": 20.0,
     "min_leaf_fraction": 0.0,
     "max_texture": 140.0,
@@ -69,6 +73,28 @@ def _index(img: np.ndarray, kind: int) -> np.ndarray:
         a = cv2.cvtColor(img, cv2.COLOR_BGR2LAB)[..., 1].astype(np.int16)   # 128 = neutral, < 128 green
         return np.clip((128 - a) * 4, 0, 255).astype(np.uint8)
     raise ValueError(f"exg-improved: index must be 0, 1 or 2 ({INDEX_NAMES}), got {kind}")
+
+
+def merge_within_gap(boxes: np.ndarray, gap_px: float, width_px: int, height_px: int) -> np.ndarray:
+    """Merge boxes ``(n, 5)`` (edges + area) whose edges are within ``gap_px`` of each other,
+    until stable; boxes touching the image border are left as they are. Areas add up."""
+    b = [list(r) for r in np.asarray(boxes, float)]
+
+    def inner(r: list) -> bool:
+        return r[0] > 0 and r[1] > 0 and r[2] < width_px and r[3] < height_px
+
+    merged = True
+    while merged:
+        merged = False
+        for i, j in ((i, j) for i in range(len(b)) for j in range(i + 1, len(b))):
+            p, q = b[i], b[j]
+            if (inner(p) and inner(q) and p[0] - gap_px <= q[2] and q[0] - gap_px <= p[2]
+                    and p[1] - gap_px <= q[3] and q[1] - gap_px <= p[3]):
+                b[i] = [min(p[0], q[0]), min(p[1], q[1]), max(p[2], q[2]), max(p[3], q[3]), p[4] + q[4]]
+                del b[j]
+                merged = True
+                break
+    return np.array(b, float).reshape(-1, boxes.shape[1])
 
 
 def exg_improved_detector(**params: float):
@@ -134,6 +160,8 @@ def exg_improved_detector(**params: float):
         boxes = np.array(rows, float)
         if p["merge_distance_px"] > 0:
             boxes = merge_by_centre_distance(boxes, p["merge_distance_px"] * s)
+        if p["merge_gap_px"] > 0:
+            boxes = merge_within_gap(boxes, p["merge_gap_px"] * s, ww, hh)
         score = np.clip(boxes[:, 4] / float(hh * ww), 0.0, 1.0)
         out = boxes[:, :4] / np.array([sx, sy, sx, sy])
         return np.column_stack([out, score])

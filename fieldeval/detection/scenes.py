@@ -127,8 +127,9 @@ def split_by_group(groups: np.ndarray, fraction: float, seed: int, *, max_group_
 def group_folds(groups: np.ndarray, k: int, seed: int, strata: np.ndarray | None = None) -> np.ndarray:
     """Fold number (0..k-1) of every sample for k-fold cross-validation by group: groups in
     a seeded random order, then largest first, each go to the fold that has the fewest
-    samples of the group's stratum (then the fewest samples). ``strata``: a label per
-    sample (e.g. "several plants in view"); a group's stratum is its most common label."""
+    samples of the group's stratum (then the fewest samples). ``strata``: an ordered label
+    per sample (e.g. 1 = "several plants in view"); a group's stratum is its highest label,
+    so that the few groups showing a rare condition at all land in different folds."""
     groups = np.asarray(groups)
     strata = np.zeros(len(groups), np.int64) if strata is None else np.asarray(strata)
     ids = np.random.default_rng(seed).permutation(np.unique(groups))
@@ -139,8 +140,7 @@ def group_folds(groups: np.ndarray, k: int, seed: int, strata: np.ndarray | None
     fold = np.zeros(len(groups), np.int64)
     for g in ids:
         member = groups == g
-        vals, n = np.unique(strata[member], return_counts=True)
-        level = int(np.searchsorted(levels, vals[np.argmax(n)]))
+        level = int(np.searchsorted(levels, strata[member].max()))
         f = min(range(k), key=lambda j: (count[j, level], count[j].sum(), j))
         fold[member] = f
         count[f] += [int((strata[member] == v).sum()) for v in levels]
