@@ -38,14 +38,16 @@ def improved_grid_counts(samples, section):
     """Every grid point of the improved variant run once over all images: per grid point the
     detections and the per-image (tp, fp, fn), so that tuning on any set of images is a sum."""
     from fieldeval.detection.detectors import classical
-    from fieldeval.detection.metrics import prf_at
+    from fieldeval.detection.metrics import matches
 
     out = []
     for vals in itertools.product(*GRID.values()):
         p = dict(zip(GRID, vals))
         det = classical("exg-improved", {**section, "exg_improved": p})
         dets = [det.detect(s.image_bgr) for s in samples]
-        counts = np.array([[prf_at([s], [d], 0.0)[k] for k in ("tp", "fp", "fn")] for s, d in zip(samples, dets)])
+        m = matches(samples, dets)
+        counts = np.stack([np.bincount(m["frame_index"][m["outcome"] == k], minlength=len(samples))
+                           for k in ("tp", "fp", "fn")], axis=1)
         out.append((p, dets, counts))
     return out
 
@@ -59,6 +61,15 @@ def tune_improved(grid, train_idx):
         if best is None or f1 > best[0]:
             best = (f1, p, dets)
     return best
+
+
+def overrides(text: str) -> dict:
+    """``"a=1,b=0.5"`` -> ``{"a": 1, "b": 0.5}`` (ints stay ints)."""
+    out = {}
+    for kv in filter(None, text.split(",")):
+        k, v = kv.split("=")
+        out[k.strip()] = int(v) if v.strip().lstrip("-").isdigit() else float(v)
+    return out
 
 
 def score(samples, dets, conf):
@@ -79,12 +90,14 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=300)
     ap.add_argument("--only-fold", type=int, default=None)
     ap.add_argument("--no-cnn", action="store_true")
+    ap.add_argument("--no-classical", action="store_true")
     ap.add_argument("--init", default="", help="start every fold's CNN from this model (e.g. models/nasir2023_sim.pt)")
     ap.add_argument("--extra-data", nargs="*", default=[], help="logs with per-frame boxes (simulated) added to "
                                                                 "every fold's CNN training part")
     ap.add_argument("--extra-every", type=int, default=4, help="use every n-th frame of --extra-data")
     ap.add_argument("--extra-zoom", type=int, default=1, help="cut every extra frame into N x N tiles, each "
                                                               "enlarged to the frame size (small simulated plants)")
+    ap.add_argument("--train", default="", help="training overrides, e.g. ema_decay=0.99,val_fraction=0.15")
     ap.add_argument("--augment", default="", help="augmentation overrides, e.g. translate=0.3,min_visible=0.1")
     ap.add_argument("--out", default="detector_real_data.json")
     args = ap.parse_args()
@@ -109,33 +122,37 @@ def main() -> None:
               "folds": {int(k): [s.name for s, f in zip(samples, fold) if f == k] for k in range(args.folds)},
               "per_fold": {}, "pooled": {}}
     held: dict[str, list] = {}
-    extra = None
+    extra_train = None
     if args.extra_data:
-        extra = zoom_tiles(load_data(args.extra_data, classes=["tobacco"], every=args.extra_every)[0], args.extra_zoom)
-        extra = [s for s in extra if len(s.boxes_px)]
-    t0 = time.perf_counter()
-    grid = improved_grid_counts(samples, section)
-    print(f"exg-improved grid: {len(grid)} parameter sets over {len(samples)} images in "
-          f"{time.perf_counter() - t0:.0f} s", flush=True)
+        tiles = zoom_tiles(load_data(args.extra_data, classes=["tobacco"], every=args.extra_every)[0], args.extra_zoom)
+        extra_train = [s for s in tiles if len(s.boxes_px)]
+    if not args.no_classical:
+        t0 = time.perf_counter()
+        grid = improved_grid_counts(samples, section)
+        print(f"exg-improved grid: {len(grid)} parameter sets over {len(samples)} images in "
+              f"{time.perf_counter() - t0:.0f} s", flush=True)
     for k in range(args.folds):
         if args.only_fold is not None and k != args.only_fold:
             continue
         tr = [s for s, f in zip(samples, fold) if f != k]
         te = [s for s, f in zip(samples, fold) if f == k]
         res = {}
-        plain = classical("exg-otsu", section)
-        res["exg-otsu"] = (score(te, [plain.detect(s.image_bgr) for s in te], 0.0), {})
-        te_idx = np.flatnonzero(fold == k)
-        fit, params, imp_dets = tune_improved(grid, np.flatnonzero(fold != k))
-        imp_te = [imp_dets[i] for i in te_idx]
-        res["exg-improved"] = (score(te, imp_te, 0.0), {"params": params, "train_f1": round(float(fit), 4)})
+        if not args.no_classical:
+            plain = classical("exg-otsu", section)
+            plain_te = [plain.detect(s.image_bgr) for s in te]
+            res["exg-otsu"] = (score(te, plain_te, 0.0), {})
+            held.setdefault("exg-otsu", []).append((te, plain_te, 0.0))
+            fit, params, imp_dets = tune_improved(grid, np.flatnonzero(fold != k))
+            imp_te = [imp_dets[i] for i in np.flatnonzero(fold == k)]
+            res["exg-improved"] = (score(te, imp_te, 0.0), {"params": params, "train_f1": round(float(fit), 4)})
+            held.setdefault("exg-improved", []).append((te, imp_te, 0.0))
         if not args.no_cnn:
             model = Path(args.out).with_suffix(f".fold{k}.pt")
             t0 = time.perf_counter()
-            over = {kv.split("=")[0]: float(kv.split("=")[1]) for kv in args.augment.split(",") if kv}
             cfg = TrainConfig(epochs=args.epochs, minutes=args.minutes, seed=args.seed, patience_epochs=60,
-                              init_from=args.init, augment=AugmentConfig(**over))
-            header = train(tr, ["tobacco"], model, cfg, extra_train=extra, progress=False)
+                              init_from=args.init, augment=AugmentConfig(**overrides(args.augment)),
+                              **overrides(args.train))
+            header = train(tr, ["tobacco"], model, cfg, extra_train=extra_train, progress=False)
             took = time.perf_counter() - t0
             for size in (320, 416):
                 det = GridCnnDetector(model, input_size_px=size, threads=2)
@@ -144,8 +161,6 @@ def main() -> None:
                                       {"train_minutes": round(took / 60, 1), "confidence": det.confidence,
                                        "stop": header["training"]["stop"], "best_epoch": header["training"]["best_epoch"]})
                 held.setdefault(f"cnn-{size}", []).append((te, d, det.confidence))
-        held.setdefault("exg-otsu", []).append((te, [plain.detect(s.image_bgr) for s in te], 0.0))
-        held.setdefault("exg-improved", []).append((te, imp_te, 0.0))
         report["per_fold"][k] = {n: {**r, **extra} for n, (r, extra) in res.items()}
         for n, (r, extra) in res.items():
             print(f"fold {k} ({len(te)} images) {n:13s} P {r['precision']:.3f} R {r['recall']:.3f} F1 {r['f1']:.3f} "
