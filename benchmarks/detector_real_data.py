@@ -6,9 +6,9 @@ feature matching (:mod:`fieldeval.detection.scenes`: ORB + RANSAC homography, >=
 inliers, connected components) and split into ``--folds`` folds (seeded, largest scenes
 first, balanced by "several plants in view"). For every fold, each detector is fitted on
 the other folds only: plain ExG + Otsu (Zhou Eq 1-3, its defaults; nothing to fit), the
-improved variant (its parameters chosen by F1 on a grid over the other folds), and the CNN
-(trained from scratch on the other folds, ``--minutes`` cap; its own validation split is
-again whole scenes). Predictions on the held-out fold are pooled over folds and scored
+improved variant (its parameters chosen on a grid by F1 over the other folds, the flattest
+optimum: see ``tune_improved``), and the CNN (trained on the other folds, from scratch or
+from ``--init``, ``--minutes`` cap; its own validation split is again whole scenes). Predictions on the held-out fold are pooled over folds and scored
 once (P, R, F1 at each detector's operating point; mAP@50, mAP@50:95 with pycocotools).
 
 Usage: python benchmarks/detector_real_data.py [--data ../shared/data/aral-tobacco]
@@ -53,14 +53,24 @@ def improved_grid_counts(samples, section):
 
 
 def tune_improved(grid, train_idx):
-    """The grid point with the best F1 on the training images (ties: the first in grid order)."""
-    best = None
-    for p, dets, counts in grid:
+    """The grid point whose neighbourhood (itself and the points one step away in one
+    parameter) has the best mean F1 on the training images: a flat optimum, which moves
+    less from one set of scenes to another than the sharpest one."""
+    keys = list(GRID)
+    pos = {tuple(GRID[k].index(p[k]) for k in keys): i for i, (p, _, _) in enumerate(grid)}
+    f1 = np.empty(len(grid))
+    for i, (_, _, counts) in enumerate(grid):
         tp, fp, fn = counts[train_idx].sum(0)
-        f1 = 2 * tp / max(2 * tp + fp + fn, 1)
-        if best is None or f1 > best[0]:
-            best = (f1, p, dets)
-    return best
+        f1[i] = 2 * tp / max(2 * tp + fp + fn, 1)
+    best = None
+    for q, i in pos.items():
+        near = [i] + [pos[r] for d in range(len(q)) for step in (-1, 1)
+                      if (r := q[:d] + (q[d] + step,) + q[d + 1:]) in pos]
+        value = float(f1[near].mean())
+        if best is None or value > best[0]:
+            best = (value, i)
+    p, dets, _ = grid[best[1]]
+    return f1[best[1]], p, dets
 
 
 def overrides(text: str) -> dict:

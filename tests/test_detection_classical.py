@@ -63,9 +63,9 @@ def test_gap_merge_joins_the_leaves_of_one_plant_but_not_plants_cut_by_the_borde
     img = np.full((480, 640, 3), (70, 100, 140), np.uint8)
     cv2.ellipse(img, (290, 240), (40, 22), 0, 0, 360, (60, 200, 90), -1)
     cv2.ellipse(img, (382, 240), (40, 22), 0, 0, 360, (60, 200, 90), -1)
-    p = dict(open_px=9, close_px=0, min_area_px=1000, max_texture=0)
+    p = dict(open_px=9, close_px=0, min_area_px=1000, max_texture=0, merge_gap_px=0)
     assert len(exg_improved_detector(**p)(img)) == 2
-    one = exg_improved_detector(**p, merge_gap_px=20)(img)
+    one = exg_improved_detector(**{**p, "merge_gap_px": 20})(img)
     assert len(one) == 1 and box_iou(one[:, :4], np.array([[250, 218, 423, 263]], float))[0, 0] > 0.9
 
 

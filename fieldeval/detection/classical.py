@@ -29,7 +29,7 @@ import numpy as np
 from ..stages.detect import excess_green, merge_by_centre_distance
 
 #: Defaults chosen by F1 on all 195 ARAL tobacco photos (640 x 480, plants of 100-400 px;
-#: in-sample F1 0.92, see benchmarks/detector_real_data.py for scene-held-out figures);
+#: in-sample F1 0.936, see benchmarks/detector_real_data.py for scene-held-out figures);
 #: the nasir2023 pipeline sets its own for the simulator's smaller plants.
 DEFAULTS: dict[str, float] = {
     "blur_px": 0.0,
@@ -39,7 +39,7 @@ DEFAULTS: dict[str, float] = {
     "border_area_factor": 1.0,
     "min_solidity": 0.0,
     "merge_distance_px": 0.0,
-    "merge_gap_px": 0.0,
+    "merge_gap_px": 30.0,
     "min_exg": 20.0,
     "min_leaf_fraction": 0.0,
     "max_texture": 140.0,
