@@ -209,24 +209,3 @@ def test_extra_training_data_stays_out_of_validation(tmp_path):
     assert header["training"]["train_images"] == 10 and header["training"]["validation_images"] == 2
     assert header["training"]["extra_train_images"] == 4
 
-
-def test_border_paste_adds_a_plant_cut_by_the_border():
-    from fieldeval.detection.augment import paste_at_border
-
-    pool = synthetic(4, 2)
-    rng = np.random.default_rng(0)
-    cfg = AugmentConfig(scale=(1.0, 1.0), border_paste_visible=(0.2, 0.5))
-    added = 0
-    for _ in range(30):
-        canvas = np.full((128, 128, 3), (50, 80, 120), np.uint8)
-        img, boxes, classes = paste_at_border(canvas, np.zeros((0, 4)), np.zeros(0, np.int64), pool, rng, cfg)
-        if len(boxes) == 0:
-            continue
-        added += 1
-        x0, y0, x1, y1 = boxes[0].astype(int)
-        assert x0 == 0 or y0 == 0 or x1 == 128 or y1 == 128              # cut by the border
-        crop = img[y0:y1, x0:x1].astype(int)
-        assert ((2 * crop[..., 1] - crop[..., 0] - crop[..., 2]) > 100).mean() > 0.2
-        assert (img[:y0] == canvas[:y0]).all() and (img[y1:] == canvas[y1:]).all()
-        assert len(classes) == 1
-    assert added >= 20

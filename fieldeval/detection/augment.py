@@ -1,7 +1,5 @@
 """Training augmentations for field images: mosaic, scale/translate, flips, 90-degree
-turns, HSV jitter (YOLOv5's gains), cast shadows, and plants pasted at the border (a
-copy-paste augmentation, Ghiasi et al. 2021: field photos show neighbouring plants cut
-by the image border, and a small set may hold few such views). Every draw comes from the ``numpy.random.Generator``
+turns, HSV jitter (YOLOv5's gains), cast shadows. Every draw comes from the ``numpy.random.Generator``
 passed in, so a seed fixes the whole stream.
 
 Images of a downward camera have no "up": horizontal and vertical flips and quarter turns
@@ -31,8 +29,6 @@ class AugmentConfig:
     hsv_v: float = 0.4
     shadow: float = 0.3            # probability of a cast shadow (a darkened half-plane)
     shadow_gain: tuple[float, float] = (0.35, 0.75)
-    border_paste: float = 0.0      # probability of pasting a plant (from the pool) cut by the image border
-    border_paste_visible: tuple[float, float] = (0.15, 0.6)   # the share of it left in view
     min_visible: float = 0.15      # a clipped box is kept if this much of its area is still in view
     min_side_px: float = 3.0
 
@@ -105,47 +101,6 @@ def cast_shadow(img: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) -
     return np.clip(img.astype(np.float32) * gain[..., None], 0, 255).astype(np.uint8)
 
 
-def paste_at_border(img: np.ndarray, boxes: np.ndarray, classes: np.ndarray, pool: list,
-                    rng: np.random.Generator, cfg: AugmentConfig):
-    """Paste the box crop of a random plant of the pool, scaled as the letterbox scales its
-    image, across a random side of ``img`` so that a ``border_paste_visible`` share of it
-    stays in view; skipped when the visible part would cover a box already there."""
-    s = pool[int(rng.integers(len(pool)))]
-    if len(s.boxes_px) == 0:
-        return img, boxes, classes
-    k = int(rng.integers(len(s.boxes_px)))
-    x0, y0, x1, y1 = np.round(s.boxes_px[k]).astype(int)
-    patch = s.image_bgr[max(y0, 0):y1, max(x0, 0):x1]
-    size = img.shape[0]
-    scale = size / max(s.width_px, s.height_px) * rng.uniform(*cfg.scale)
-    pw, ph = max(2, int(round(patch.shape[1] * scale))), max(2, int(round(patch.shape[0] * scale)))
-    if patch.size == 0 or pw >= size or ph >= size:
-        return img, boxes, classes
-    patch = cv2.resize(patch, (pw, ph), interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
-    side = int(rng.integers(4))                       # 0 left, 1 right, 2 top, 3 bottom
-    f = rng.uniform(*cfg.border_paste_visible)
-    if side < 2:
-        vis = max(1, int(round(pw * f)))
-        px = -(pw - vis) if side == 0 else size - vis
-        py = int(rng.integers(0, size - ph + 1))
-    else:
-        vis = max(1, int(round(ph * f)))
-        py = -(ph - vis) if side == 2 else size - vis
-        px = int(rng.integers(0, size - pw + 1))
-    bx0, by0, bx1, by1 = max(px, 0), max(py, 0), min(px + pw, size), min(py + ph, size)
-    if min(bx1 - bx0, by1 - by0) < cfg.min_side_px:
-        return img, boxes, classes
-    if len(boxes):
-        iw = np.minimum(boxes[:, 2], bx1) - np.maximum(boxes[:, 0], bx0)
-        ih = np.minimum(boxes[:, 3], by1) - np.maximum(boxes[:, 1], by0)
-        if ((iw > 0) & (ih > 0)).any():
-            return img, boxes, classes
-    img = img.copy()
-    img[by0:by1, bx0:bx1] = patch[by0 - py:by1 - py, bx0 - px:bx1 - px]
-    boxes = np.vstack([boxes.reshape(-1, 4), [[bx0, by0, bx1, by1]]]).astype(float)
-    return img, boxes, np.append(classes, s.classes[k])
-
-
 def augment(pool: list, index: int, size: int, rng: np.random.Generator,
             cfg: AugmentConfig = AugmentConfig()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One training image ``(size x size BGR, boxes (n, 4), classes (n,))`` from sample
@@ -176,8 +131,6 @@ def augment(pool: list, index: int, size: int, rng: np.random.Generator,
         clipped = np.clip(pb, 0, size)
         keep = _keep(pb, clipped, cfg)
         boxes, classes = clipped[keep], s.classes[keep]
-    if cfg.border_paste > 0 and rng.random() < cfg.border_paste:
-        out, boxes, classes = paste_at_border(out, boxes.reshape(-1, 4), classes, pool, rng, cfg)
     out = hsv_jitter(out, rng, cfg)
     if rng.random() < cfg.shadow:
         out = cast_shadow(out, rng, cfg)
