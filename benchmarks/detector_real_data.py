@@ -102,11 +102,6 @@ def main() -> None:
     ap.add_argument("--no-cnn", action="store_true")
     ap.add_argument("--no-classical", action="store_true")
     ap.add_argument("--init", default="", help="start every fold's CNN from this model (e.g. models/nasir2023_sim.pt)")
-    ap.add_argument("--extra-data", nargs="*", default=[], help="logs with per-frame boxes (simulated) added to "
-                                                                "every fold's CNN training part")
-    ap.add_argument("--extra-every", type=int, default=4, help="use every n-th frame of --extra-data")
-    ap.add_argument("--extra-zoom", type=int, default=1, help="cut every extra frame into N x N tiles, each "
-                                                              "enlarged to the frame size (small simulated plants)")
     ap.add_argument("--train", default="", help="training overrides, e.g. ema_decay=0.99,val_fraction=0.15")
     ap.add_argument("--augment", default="", help="augmentation overrides, e.g. translate=0.3,min_visible=0.1")
     ap.add_argument("--out", default="detector_real_data.json")
@@ -115,7 +110,7 @@ def main() -> None:
     import torch
 
     from fieldeval.config import DEFAULTS
-    from fieldeval.detection.data import load_data, load_yolo_folder, zoom_tiles
+    from fieldeval.detection.data import load_yolo_folder
     from fieldeval.detection.detectors import classical
     from fieldeval.detection.infer import GridCnnDetector
     from fieldeval.detection.scenes import group_folds, scene_groups
@@ -132,10 +127,6 @@ def main() -> None:
               "folds": {int(k): [s.name for s, f in zip(samples, fold) if f == k] for k in range(args.folds)},
               "per_fold": {}, "pooled": {}}
     held: dict[str, list] = {}
-    extra_train = None
-    if args.extra_data:
-        tiles = zoom_tiles(load_data(args.extra_data, classes=["tobacco"], every=args.extra_every)[0], args.extra_zoom)
-        extra_train = [s for s in tiles if len(s.boxes_px)]
     if not args.no_classical:
         t0 = time.perf_counter()
         grid = improved_grid_counts(samples, section)
@@ -162,7 +153,7 @@ def main() -> None:
             cfg = TrainConfig(epochs=args.epochs, minutes=args.minutes, seed=args.seed, patience_epochs=60,
                               init_from=args.init, augment=AugmentConfig(**overrides(args.augment)),
                               **overrides(args.train))
-            header = train(tr, ["tobacco"], model, cfg, extra_train=extra_train, progress=False)
+            header = train(tr, ["tobacco"], model, cfg, progress=False)
             took = time.perf_counter() - t0
             for size in (320, 416):
                 det = GridCnnDetector(model, input_size_px=size, threads=2)

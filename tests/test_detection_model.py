@@ -182,30 +182,3 @@ def test_fine_tuning_starts_from_the_given_model(tmp_path):
     other = GridDetector(default_arch(1, [[5, 5], [9, 9], [15, 15]], 64, widths=(4, 8, 8, 16, 32), blocks=SMALL["blocks"]))
     assert _init_from(other, tmp_path / "a.pt")["tensors_loaded"] < len(a)     # only the matching shapes
 
-
-def test_zoom_tiles_enlarge_plants_and_keep_them_on_the_pixels():
-    from fieldeval.detection.data import zoom_tiles
-
-    s = synthetic(3, 4)
-    tiles = zoom_tiles(s, 2)
-    assert len(tiles) == 12 and all(t.image_bgr.shape == (96, 128, 3) for t in tiles)
-    for t in tiles:
-        for b, cut in zip(t.boxes_px, t.truncated):
-            assert ((b >= 0) & (b <= [128, 96, 128, 96])).all()
-            x0, y0, x1, y1 = np.round(b).astype(int)
-            crop = t.image_bgr[y0:y1, x0:x1].astype(int)
-            assert ((2 * crop[..., 1] - crop[..., 0] - crop[..., 2]) > 100).mean() > 0.3
-            if not cut:                               # whole discs come out twice as large
-                assert (b[2:] - b[:2]).min() >= 2 * 20 - 2
-    whole = sum(int((~t.truncated).sum()) for t in tiles)
-    assert whole + sum(int(t.truncated.sum()) for t in tiles) >= sum(len(x.boxes_px) for x in s)
-
-
-def test_extra_training_data_stays_out_of_validation(tmp_path):
-    cfg = TrainConfig(input_size_px=64, epochs=1, batch_size=4, seed=0, threads=1, close_mosaic_epochs=0, **SMALL)
-    samples, extra = synthetic(8, 0), synthetic(4, 1)
-    header = train(samples[:6], ["plant"], tmp_path / "m.pt", cfg, val_samples=samples[6:], extra_train=extra,
-                   progress=False, log=lambda m: None)
-    assert header["training"]["train_images"] == 10 and header["training"]["validation_images"] == 2
-    assert header["training"]["extra_train_images"] == 4
-

@@ -34,12 +34,6 @@ def add_subcommands(subparsers) -> None:
     t.add_argument("--classes", help="comma-separated class names (default: classes.txt / data.yaml, else ids)")
     t.add_argument("--init", help="start from this fieldeval model (fine-tuning, e.g. from one trained on "
                                   "simulated logs); default: from scratch")
-    t.add_argument("--extra-data", nargs="+", default=[],
-                   help="more training data (YOLO folder or logs, e.g. simulated ones), added to the training "
-                        "part only, never to validation")
-    t.add_argument("--extra-zoom", type=int, default=1, metavar="N",
-                   help="cut every --extra-data image into N x N tiles, each enlarged to the image size "
-                        "(makes small simulated plants the size of the photos' plants; default 1 = as is)")
     t.add_argument("--every", type=int, default=1, help="logs: use every n-th frame")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(func=cmd_train)
@@ -96,13 +90,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     cfg = TrainConfig(input_size_px=args.input_size, epochs=args.epochs, minutes=args.minutes,
                       batch_size=args.batch_size, val_fraction=args.val_fraction, seed=args.seed,
                       threads=args.threads, patience_epochs=args.patience, init_from=args.init or "")
-    extra = None
-    if args.extra_data:
-        from .data import zoom_tiles
-        extra = [s for s in zoom_tiles(_load(args.extra_data, classes, args.every)[0], args.extra_zoom)
-                 if len(s.boxes_px)]
-    label = " ".join(args.data) + (f" + extra {' '.join(args.extra_data)}" if extra else "")
-    header = train(samples, classes, args.out, cfg, extra_train=extra, data_label=label, progress=not args.quiet)
+    header = train(samples, classes, args.out, cfg, data_label=" ".join(args.data), progress=not args.quiet)
     tr = header["training"]
     print(f"{args.out}: classes {', '.join(header['classes'])}, input {header['input_size_px']} px, "
           f"confidence {header['confidence']:.3f}; validation mAP@50 {tr['val_map50']:.3f}, F1 {tr['val_f1']:.3f} "

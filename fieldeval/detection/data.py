@@ -232,32 +232,3 @@ def summary(samples: list[Sample]) -> dict:
     return {"images": len(samples), "boxes": sum(len(s.boxes_px) for s in samples),
             "images_without_boxes": sum(1 for s in samples if len(s.boxes_px) == 0)}
 
-
-def zoom_tiles(samples: list[Sample], n: int, *, min_visible: float = 0.15) -> list[Sample]:
-    """Each sample cut into ``n x n`` tiles, each enlarged back to the sample's size (a camera
-    ``n`` times closer to the ground): small plants of one data set (e.g. the simulator's,
-    seen from 0.6 m) become the size of another's. A box is kept in a tile when at least
-    ``min_visible`` of its area lies inside (then clipped; flagged truncated if cut)."""
-    if n < 1:
-        raise FieldevalError(f"zoom: tiles per side must be >= 1, got {n}")
-    if n == 1:
-        return list(samples)
-    out = []
-    for s in samples:
-        h, w = s.height_px, s.width_px
-        xs, ys = np.linspace(0, w, n + 1).round().astype(int), np.linspace(0, h, n + 1).round().astype(int)
-        area = np.prod(s.boxes_px[:, 2:] - s.boxes_px[:, :2], axis=1)
-        for r in range(n):
-            for c in range(n):
-                x0, x1, y0, y1 = xs[c], xs[c + 1], ys[r], ys[r + 1]
-                tile = cv2.resize(s.image_bgr[y0:y1, x0:x1], (w, h), interpolation=cv2.INTER_LINEAR)
-                b = np.column_stack([s.boxes_px[:, 0].clip(x0, x1), s.boxes_px[:, 1].clip(y0, y1),
-                                     s.boxes_px[:, 2].clip(x0, x1), s.boxes_px[:, 3].clip(y0, y1)])
-                seen = np.prod(b[:, 2:] - b[:, :2], axis=1)
-                keep = seen >= min_visible * np.maximum(area, 1e-9)
-                cut = (b != s.boxes_px).any(axis=1)
-                sx, sy = w / (x1 - x0), h / (y1 - y0)
-                b = (b[keep] - [x0, y0, x0, y0]) * [sx, sy, sx, sy]
-                out.append(Sample(f"{s.name}@{r}{c}", tile, b, s.classes[keep], s.truncated[keep] | cut[keep], w, h,
-                                  source=s.source, group=s.group, meta={**s.meta, "tile": (n, r, c)}))
-    return out

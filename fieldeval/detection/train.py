@@ -147,13 +147,10 @@ def _param_groups(model, weight_decay: float):
 
 
 def train(samples: list[Sample], classes: list[str], out_path: str | Path, cfg: TrainConfig = TrainConfig(), *,
-          val_samples: list[Sample] | None = None, extra_train: list[Sample] | None = None,
-          data_label: str = "", progress: bool = True, log=None) -> dict:
+          val_samples: list[Sample] | None = None, data_label: str = "", progress: bool = True,
+          log=None) -> dict:
     """Train, keep the best EMA weights by validation mAP@50, pick the confidence that
-    maximizes validation F1, write the model file; returns its header.
-
-    ``extra_train``: samples added to the training part only (e.g. simulated frames next to
-    real photos); they never enter validation, and the anchors stay those of ``samples``."""
+    maximizes validation F1, write the model file; returns its header."""
     import torch
 
     from .anchors import kmeans_anchors
@@ -184,9 +181,6 @@ def train(samples: list[Sample], classes: list[str], out_path: str | Path, cfg: 
     wh = np.concatenate([(s.boxes_px[:, 2:] - s.boxes_px[:, :2]) * size / max(s.width_px, s.height_px)
                          for s in train_set if len(s.boxes_px)] or [np.zeros((0, 2))])
     anchors = kmeans_anchors(wh, cfg.n_anchors, cfg.seed)
-    if extra_train:
-        train_set = train_set + list(extra_train)
-        say(f"train: plus {summary(list(extra_train))} of extra training data")
     arch = default_arch(len(classes), anchors.round(2).tolist(), size, cfg.widths, cfg.blocks, cfg.sppf)
     model = GridDetector(arch)
     init_note = None
@@ -273,7 +267,6 @@ def train(samples: list[Sample], classes: list[str], out_path: str | Path, cfg: 
         "training": {
             "data": data_label, "init_from": init_note, "seed": cfg.seed, "threads": cfg.threads, "epochs_run": epoch + 1,
             "best_epoch": best["epoch"] + 1, "stop": stop_reason, "train_images": len(train_set),
-            "extra_train_images": len(extra_train or []),
             "validation_images": len(val_set), "validation": how, "val_map50": best["map50"],
             "val_map50_95": best["map50_95"], "val_f1": f1, "train_seconds": round(elapsed, 1),
             "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items() if k != "augment"},
