@@ -231,4 +231,3 @@ def summary(samples: list[Sample]) -> dict:
     """Counts of images, boxes and images without any box."""
     return {"images": len(samples), "boxes": sum(len(s.boxes_px) for s in samples),
             "images_without_boxes": sum(1 for s in samples if len(s.boxes_px) == 0)}
-
