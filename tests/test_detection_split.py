@@ -55,16 +55,6 @@ def test_held_out_parts_and_folds_are_whole_groups():
     assert sizes.max() - sizes.min() <= 8
 
 
-def test_stratified_validation_split_keeps_rare_scenes_on_both_sides():
-    groups = np.repeat(np.arange(10), [20, 12, 10, 9, 8, 8, 6, 3, 2, 1])
-    strata = np.isin(groups, [6, 8, 9]).astype(int)          # three small scenes with several plants
-    for seed in range(5):
-        keep, held = split_by_group(groups, 0.2, seed, strata=strata)
-        assert set(groups[keep]).isdisjoint(groups[held]) and len(keep) + len(held) == len(groups)
-        assert strata[keep].any() and strata[held].any()
-        assert 0 < len(held) <= 0.3 * len(groups)
-
-
 def test_groups_showing_a_rare_condition_go_to_different_folds():
     # three groups show several plants at all (group 1 in half of its images): one per fold
     groups = np.repeat(np.arange(8), [30, 6, 20, 10, 9, 8, 1, 2])

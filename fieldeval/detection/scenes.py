@@ -96,25 +96,14 @@ def scene_groups(samples: list[Sample], *, min_inliers: int = 25) -> np.ndarray:
     return np.array([rank[v] for v in labels], np.int64)
 
 
-def split_by_group(groups: np.ndarray, fraction: float, seed: int, *, max_group_share: float = 0.5,
-                   strata: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def split_by_group(groups: np.ndarray, fraction: float, seed: int, *, max_group_share: float = 0.5
+                   ) -> tuple[np.ndarray, np.ndarray]:
     """``(kept, held_out)`` index arrays: whole groups, taken in a seeded random order, go
     to the held-out part until it has ``fraction`` of the samples. A group larger than
     ``max_group_share`` of that target stays in the kept part (a held-out part of one big
     scene would say little). With a single group, the last ``fraction`` of it is held out
-    (logs: a contiguous stretch of frames). ``strata`` (an ordered label per sample, a
-    group's stratum its highest label): the split is made within each stratum, so that
-    the few groups showing a rare condition are not all held out."""
+    (logs: a contiguous stretch of frames)."""
     groups = np.asarray(groups)
-    if strata is not None:
-        strata = np.asarray(strata)
-        level = {g: strata[groups == g].max() for g in np.unique(groups)}
-        of = np.array([level[g] for g in groups])
-        parts = [np.flatnonzero(of == v) for v in np.unique(of)]
-        held = np.concatenate([idx[split_by_group(groups[idx], fraction, seed, max_group_share=max_group_share)[1]]
-                               for idx in parts if len(np.unique(groups[idx])) > 1] or [np.zeros(0, np.int64)])
-        mask = np.isin(np.arange(len(groups)), held)
-        return np.flatnonzero(~mask), np.flatnonzero(mask)
     n = len(groups)
     ids, sizes = np.unique(groups, return_counts=True)
     target = fraction * n

@@ -65,9 +65,7 @@ def validation_split(samples: list[Sample], fraction: float, seed: int, *, block
     """``(train, validation, how)`` indices. Logs: every log is cut into ``blocks_per_log``
     stretches of consecutive frames and a seeded ``fraction`` of the stretches is held out
     (neighbouring video frames overlap; whole stretches keep that overlap small). Images:
-    whole scenes (:func:`.scenes.scene_groups`), seeded, split apart within "one plant in
-    view" and "several plants in view" scenes (these are few: all of them held out would
-    leave training without a single plant cut by the border)."""
+    whole scenes (:func:`.scenes.scene_groups`), seeded."""
     if fraction <= 0:
         return list(range(len(samples))), [], "none"
     if all(s.group for s in samples):
@@ -81,12 +79,10 @@ def validation_split(samples: list[Sample], fraction: float, seed: int, *, block
                 (val if k in held else train).extend(part.tolist())
         return sorted(train), sorted(val), f"{blocks_per_log} stretches of frames per log, {fraction:.0%} held out"
     groups = scene_groups(samples)
-    several = np.array([len(s.boxes_px) > 1 for s in samples], np.int64)    # scenes with several plants in view
-    keep, held = split_by_group(groups, fraction, seed, strata=several)
+    keep, held = split_by_group(groups, fraction, seed)
     if len(held) == 0:
         keep, held = split_by_group(groups, fraction, seed, max_group_share=math.inf)
-    return (keep.tolist(), held.tolist(),
-            f"whole scenes ({len(set(groups[held]))} of {groups.max() + 1}, stratified by several plants in view)")
+    return keep.tolist(), held.tolist(), f"whole scenes ({len(set(groups[held]))} of {groups.max() + 1})"
 
 
 def _batch(pool, indices, size, rng, cfg):
