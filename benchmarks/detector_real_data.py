@@ -8,12 +8,15 @@ first, balanced by "several plants in view"). For every fold, each detector is f
 the other folds only: plain ExG + Otsu (Zhou Eq 1-3, its defaults; nothing to fit), the
 improved variant (its parameters chosen on a grid by F1 over the other folds, the flattest
 optimum: see ``tune_improved``), and the CNN (trained on the other folds, from scratch or
-from ``--init``, ``--minutes`` cap; its own validation split is again whole scenes). Predictions on the held-out fold are pooled over folds and scored
-once (P, R, F1 at each detector's operating point; mAP@50, mAP@50:95 with pycocotools).
+from ``--init``, ``--minutes`` cap; its own validation split is again whole scenes).
+Predictions on the held-out fold are pooled over folds and scored once (P, R, F1 at each
+detector's operating point; mAP@50, mAP@50:95 with pycocotools).
 
 Usage: python benchmarks/detector_real_data.py [--data ../shared/data/aral-tobacco]
-       [--folds 3] [--minutes 30] [--epochs 300] [--only-fold K] [--out results.json]
-Long: about ``folds x minutes`` of CPU. Run it with ``nice``.
+       [--folds 3] [--minutes 30] [--epochs 300] [--only-fold K] [--init MODEL]
+       [--no-cnn | --no-classical] [--train k=v,...] [--augment k=v,...] [--out results.json]
+Long: ~20 min on 2 cores for 3 folds with ``--init models/nasir2023_sim.pt`` (early stops);
+at most ``folds x minutes`` of training. Run it with ``nice``.
 """
 
 from __future__ import annotations
