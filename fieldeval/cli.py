@@ -12,7 +12,7 @@ import importlib
 import sys
 
 from . import __version__
-from .errors import FieldevalError
+from .errors import FieldevalError, one_line_warnings
 
 #: Modules that contribute sub-commands, in the order their commands are listed.
 SUBCOMMAND_MODULES = [
@@ -49,6 +49,11 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 1
+    with one_line_warnings():      # restored on leaving: main() is called by tests too
+        return _run(args)
+
+
+def _run(args: argparse.Namespace) -> int:
     try:
         return int(args.func(args) or 0)
     except FieldevalError as exc:

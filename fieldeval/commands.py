@@ -20,18 +20,19 @@ def cmd_run(args: argparse.Namespace) -> int:
     from .run import output_dirs, run_log, run_logs
 
     logs = [Path(p) for p in args.logs]
+    _check_pipeline_arg(args.pipeline)
     outs = output_dirs(logs, Path(args.out))
     if len(logs) == 1:  # one log: errors propagate as one line, per-stage progress
-        print(f"fieldeval run: {logs[0]} -> {outs[0]}/metrics.json", file=sys.stderr)
         m = run_log(logs[0], outs[0], pipeline=args.pipeline, cache_dir=args.cache,
-                    progress=None if args.quiet else _progress(outs[0].name))
+                    progress=None if args.quiet else _progress(logs[0].name), salvage=args.salvage)
+        print(f"fieldeval run: {logs[0]} -> {outs[0]}/metrics.json, {_pipeline_used(outs[0])}", file=sys.stderr)
         print(summary_line(logs[0].name, m))
         if args.rerun:
             from .config import load_pipeline
             from .report.rerun_export import export_rerun
 
             topics = load_pipeline(_manifest_pipeline(outs[0]))["topics"]
-            print(f"fieldeval run: Rerun recording {export_rerun(logs[0], outs[0], args.rerun, topics)}", file=sys.stderr)
+            print(f"fieldeval run: Rerun recording {export_rerun(logs[0], outs[0], args.rerun, topics, args.salvage)}", file=sys.stderr)
         return 0
     if args.rerun:
         raise FieldevalError("--rerun takes one log")
@@ -42,21 +43,39 @@ def cmd_run(args: argparse.Namespace) -> int:
             print(f"fieldeval run: {log}: error: {res['error']}", file=sys.stderr)
         else:
             print(summary_line(log.name, res["metrics"]))
-            if not args.quiet:
-                print(f"  -> {where[log]}/metrics.json", file=sys.stderr)
+            print(f"  -> {where[log]}/metrics.json, {_pipeline_used(where[log])}", file=sys.stderr)
 
     results = run_logs(logs, Path(args.out), pipeline=args.pipeline, cache_dir=args.cache, jobs=args.jobs,
-                       on_done=done)
+                       on_done=done, salvage=args.salvage)
     failed = sum("error" in r for r in results)
     if failed:
         print(f"fieldeval run: {failed} of {len(logs)} logs failed", file=sys.stderr)
     return 2 if failed else 0
 
 
+def _check_pipeline_arg(pipeline: str | None) -> None:
+    """A --pipeline that names an existing path must be a regular file (a FIFO would block
+    the TOML reader); a bare name is looked up under pipelines/ later."""
+    import os
+
+    from .inputs import require_regular_file
+
+    if pipeline and os.path.lexists(pipeline):
+        require_regular_file(pipeline, "pipeline file")
+
+
 def _manifest_pipeline(run_dir: Path) -> str:
     import json
 
     return json.loads((run_dir / "manifest.json").read_text())["pipeline"]["path"]
+
+
+def _pipeline_used(run_dir: Path) -> str:
+    """``pipeline PATH (sha256 …)``: which pipeline file the run used, from its manifest."""
+    import json
+
+    p = json.loads((run_dir / "manifest.json").read_text())["pipeline"]
+    return f"pipeline {p['path']} (sha256 {p['sha256'][:12]})"
 
 
 def summary_line(name: str, m: dict) -> str:
@@ -110,6 +129,10 @@ def add_subcommands(sub) -> None:
                    help="replay several logs in parallel: one Dask worker process per job (default: %(default)s)")
     p.add_argument("--rerun", metavar="FILE.rrd",
                    help="also write a Rerun recording of the replay (one log only; open with `rerun FILE.rrd`)")
+    p.add_argument("--salvage", action="store_true",
+                   help="evaluate a damaged MCAP log anyway: only the chunks that pass their checks are "
+                        "read, and metrics.json records what was lost (without it a damaged log stops "
+                        "with one line saying what is lost and what survives, exit status 2)")
     p.add_argument("-q", "--quiet", action="store_true", help="no per-stage progress")
     p.set_defaults(func=cmd_run)
 

@@ -2,13 +2,20 @@
 
 A pipeline file describes one experiment setup (topics, rig geometry, stage parameters).
 Errors name the file, the key and its line, e.g.
-``pipelines/x.toml:31: [schedule].margin_m: -1 is less than the minimum of 0``.
+``pipelines/x.toml:31: [schedule].margin_m: -1 is less than the minimum of 0``. Every
+number must be finite (TOML allows ``nan`` and ``inf``; a pipeline may not use them).
+
+Which file runs (:func:`resolve_pipeline_path`, :func:`shipped_pipeline`): a path given by
+the user must exist; a bare name given by the user that is no existing path, and a name in
+a log's metadata (always), are looked up under the shipped pipelines/ only, never in the
+current folder.
 """
 
 from __future__ import annotations
 
 import copy
 import json
+import math
 import re
 import tomllib
 from functools import lru_cache
@@ -37,9 +44,12 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "detector": "exg-otsu",
         "decode_reduction": "auto",
         "detect_width_px": 320,
-        "merge_distance_px": 30.0,
         "min_area_px": 40,
         "min_exg": 20.0,
+        "min_contrast_exg": 30.0,
+        "max_vegetation_fraction": 0.7,
+        "merge_distance_m": 0.05,
+        "merge_min_fill": 0.4,
         "ignore_border_px": 2,
     },
     "localize": {"camera_model": "pinhole"},
@@ -47,7 +57,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     "schedule": {
         "model": "delay_action",
         "margin_m": 0.01,
-        "trigger_line_px": 0.0,
+        "trigger_line_frac": 0.0,
         "processing_time_s": 0.03,
         "command_latency_s": 0.005,
         "valve_open_s": 0.045,
@@ -122,8 +132,28 @@ def _where(path: list) -> str:
     return head + rest
 
 
+def _first_non_finite(obj: Any, path: list) -> tuple[list, float] | None:
+    """Key path and value of the first nan / inf number in ``obj`` (file order), or None."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return path, obj
+    items = obj.items() if isinstance(obj, dict) else enumerate(obj) if isinstance(obj, list) else ()
+    for key, value in items:
+        found = _first_non_finite(value, path + [key])
+        if found:
+            return found
+    return None
+
+
 def validate_pipeline(cfg: dict, source: str = "<pipeline>", text: str = "") -> None:
-    """Raise FieldevalError for the first schema violation (deterministic order)."""
+    """Raise FieldevalError for the first non-finite number, else the first schema
+    violation (deterministic order)."""
+    bad = _first_non_finite(cfg, [])
+    if bad:
+        path, value = bad
+        line = _line_of(text, path) if text else None
+        loc = f"{source}:{line}" if line else source
+        raise FieldevalError(f"{loc}: {_where(path)}: {value} is not a finite number "
+                             "(TOML nan / inf are not allowed in a pipeline file)")
     validator = jsonschema.Draft202012Validator(_schema())
     errors = sorted(validator.iter_errors(cfg), key=lambda e: (list(map(str, e.absolute_path)), e.message))
     if not errors:
@@ -147,8 +177,9 @@ def load_pipeline(path: str | Path) -> dict[str, Any]:
     path = Path(path)
     if not path.is_file():
         known = ", ".join(sorted(p.name for p in pipelines_dir().glob("*.toml")))
-        raise FieldevalError(f"pipeline file {path} does not exist (pipelines shipped with fieldeval: {known})")
-    text = path.read_text(encoding="utf-8")
+        what = "is not a regular file" if path.exists() else "does not exist"
+        raise FieldevalError(f"pipeline file {path} {what} (pipelines shipped with fieldeval: {known})")
+    text = _read_text(path, f"pipeline file {path}")
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -168,6 +199,23 @@ def load_pipeline(path: str | Path) -> dict[str, Any]:
     cfg["_source"] = str(path)
     cfg["_n_nozzles"] = n_nozzles
     return cfg
+
+
+#: A pipeline or valve-fit file larger than this is not one (and is not read whole).
+MAX_TEXT_BYTES = 10 * 1024 * 1024
+
+
+def _read_text(path: Path, what: str) -> str:
+    """The UTF-8 text of a regular file; FieldevalError (one line) when it cannot be."""
+    try:
+        size = path.stat().st_size
+        if size > MAX_TEXT_BYTES:
+            raise FieldevalError(f"{what} is {size} bytes; expected a text file of at most {MAX_TEXT_BYTES} bytes")
+        return path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise FieldevalError(f"{what} is not UTF-8 text (byte {exc.start}: {exc.reason})") from None
+    except OSError as exc:
+        raise FieldevalError(f"{what} cannot be read ({exc.strerror or type(exc).__name__})") from None
 
 
 def models_dir() -> Path:
@@ -193,7 +241,11 @@ def _resolve_model(pipeline: Path, text: str, detect: dict) -> dict[str, str]:
     found = next((t for t in tries if t.is_file()), None)
     if found is None:
         raise FieldevalError(f"{where}: model file {name!r} not found (looked at {', '.join(map(str, tries))})")
-    return {"model": str(found.resolve()), "model_sha256": file_sha256(found)}
+    try:
+        sha = file_sha256(found)
+    except OSError as exc:
+        raise FieldevalError(f"{where}: model file {found} cannot be read ({exc.strerror or type(exc).__name__})") from None
+    return {"model": str(found.resolve()), "model_sha256": sha}
 
 
 def _timing_from_fit(pipeline: Path, text: str, section: str, fit_file: str) -> dict[str, float]:
@@ -204,24 +256,71 @@ def _timing_from_fit(pipeline: Path, text: str, section: str, fit_file: str) -> 
 
     fit_path = (pipeline.parent / fit_file) if not Path(fit_file).is_absolute() else Path(fit_file)
     where = f"{pipeline}:{_line_of(text, [section, 'valve_fit'])}: [{section}].valve_fit"
+    if not fit_path.exists():
+        raise FieldevalError(f"{where}: {fit_path} does not exist (make it with `fieldeval valve fit LOG --json FILE`)")
+    if not fit_path.is_file():
+        raise FieldevalError(f"{where}: {fit_path} is not a regular file (expected a `fieldeval valve fit --json` result)")
+    fit_text = _read_text(fit_path, f"{where}: {fit_path}")
     try:
-        fit = json.loads(fit_path.read_text())
-        timing = timing_from_fit(fit)
-    except FileNotFoundError:
-        raise FieldevalError(f"{where}: {fit_path} does not exist (make it with `fieldeval valve fit LOG --json FILE`)") from None
-    except (ValueError, KeyError, TypeError) as exc:
+        fit = json.loads(fit_text)
+    except ValueError as exc:
         raise FieldevalError(f"{where}: {fit_path} is not a `fieldeval valve fit --json` result ({exc})") from None
+    try:
+        timing = timing_from_fit(fit, source=str(fit_path))
+    except FieldevalError as exc:
+        raise FieldevalError(f"{where}: {exc}") from None
+    except (ValueError, KeyError, TypeError, IndexError, AttributeError) as exc:
+        raise FieldevalError(f"{where}: {fit_path} is not a `fieldeval valve fit --json` result "
+                             f"({type(exc).__name__}: {exc})") from None
     return {"valve_open_s": timing["valve_open_s"], "valve_close_s": timing["valve_close_s"]}
 
 
+def _toml_name(name: str) -> str:
+    return name if name.endswith(".toml") else name + ".toml"
+
+
+def _has_separator(name: str) -> bool:
+    return "/" in name or "\\" in name
+
+
 def resolve_pipeline_path(name_or_path: str) -> Path:
-    """A path as given, or a bare name looked up under pipelines/ (``zhou2021`` or ``zhou2021.toml``)."""
-    p = Path(name_or_path)
-    if p.is_file():
-        return p
-    stem = p.name if p.suffix else p.name + ".toml"
-    cand = pipelines_dir() / stem
-    return cand if cand.is_file() else p
+    """The pipeline file the user named (``--pipeline``), as an absolute path.
+
+    An existing file is used as given. Otherwise a bare name (no path separator:
+    ``zhou2021`` or ``zhou2021.toml``) is the shipped ``pipelines/`` file of that name. A
+    path that does not exist is a FieldevalError, never a fallback to a shipped file; it
+    suggests the shipped file of the same name where there is one.
+    """
+    given = Path(name_or_path)
+    if given.is_file():
+        return given.resolve()
+    if given.exists():
+        raise FieldevalError(f"pipeline {name_or_path!r}: {given} is not a regular file")
+    if name_or_path and not _has_separator(name_or_path) and name_or_path not in (".", ".."):
+        cand = pipelines_dir() / _toml_name(name_or_path)
+        if cand.is_file():
+            return cand.resolve()
+    known = ", ".join(sorted(p.name for p in pipelines_dir().glob("*.toml")))
+    hint = ""
+    if given.name and (pipelines_dir() / _toml_name(given.name)).is_file():
+        hint = f"; the shipped one of that name is pipelines/{_toml_name(given.name)}"
+    raise FieldevalError(f"pipeline file {name_or_path} does not exist{hint} (pipelines shipped with "
+                         f"fieldeval: {known})")
+
+
+def shipped_pipeline(name: str, where: str) -> Path:
+    """The shipped ``pipelines/`` file a log's metadata names (absolute path): a bare file
+    name only (docs/conventions.md), looked up nowhere else; ``where`` starts the error line."""
+    if (not name or _has_separator(name) or name in (".", "..") or Path(name).is_absolute()
+            or ".." in Path(name).parts):
+        raise FieldevalError(f"{where}: the log's metadata names pipeline {name!r}; a log may name only a "
+                             "file under pipelines/ by its bare name (e.g. zhou2021.toml); pass --pipeline FILE")
+    cand = pipelines_dir() / _toml_name(name)
+    if not cand.is_file():
+        known = ", ".join(sorted(p.name for p in pipelines_dir().glob("*.toml")))
+        raise FieldevalError(f"{where}: the log names pipeline {name!r}, which is not under pipelines/ "
+                             f"(shipped: {known}); pass --pipeline FILE")
+    return cand.resolve()
 
 
 def stage_params(cfg: dict, sections: tuple[str, ...]) -> dict[str, Any]:

@@ -1,7 +1,10 @@
 """Atomic, deterministic output files: JSON, text and Parquet.
 
-Every writer goes through a temporary file in the target folder and ``os.replace``, so a
-crash never leaves a half-written output and nothing already written is lost.
+Every writer goes through a temporary file in the target folder (a unique name, so that
+concurrent writers never collide), ``fsync`` and ``os.replace``, so a crash never leaves a
+half-written output and nothing already written is lost. Files are created with mode
+``0o666`` filtered by the process umask (0644 under the usual umask 022), like any other
+program's files; a failed write removes its temporary file before the error propagates.
 """
 
 from __future__ import annotations
@@ -9,23 +12,52 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
+import secrets
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 
+def _write_all(fd: int, data: bytes) -> None:
+    """Write every byte of ``data`` to ``fd`` (the one place file contents hit the OS)."""
+    view = memoryview(data)
+    while view:
+        view = view[os.write(fd, view):]
+
+
+def write_new_file(path: str | Path, data: bytes, *, fsync: bool = False) -> Path:
+    """Create ``path`` (it must not exist) holding ``data``; mode 0o666 & ~umask. On any
+    failure the partly written file is removed and the error re-raised."""
+    path = Path(path)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o666)
+    try:
+        try:
+            _write_all(fd, data)
+            if fsync:
+                os.fsync(fd)
+        finally:
+            os.close(fd)
+    except BaseException:
+        path.unlink(missing_ok=True)
+        raise
+    return path
+
+
+def unique_name(stem: str) -> str:
+    """``stem`` + ``-<pid>-<random hex>``: a name no other process or call will pick."""
+    return f"{stem}-{os.getpid()}-{secrets.token_hex(6)}"
+
+
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    tmp = path.with_name(unique_name(f".{path.name}") + ".tmp")
     try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
+        write_new_file(tmp, data, fsync=True)
         os.replace(tmp, path)
     except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+        tmp.unlink(missing_ok=True)
         raise
     return path
 
@@ -61,12 +93,17 @@ def write_json(path: str | Path, obj: Any) -> Path:
     return atomic_write_text(path, dumps_json(obj))
 
 
-def write_parquet(path: str | Path, df) -> Path:
-    """A DataFrame as Parquet (zstd, no index), byte-identical for identical frames."""
+def parquet_bytes(df) -> bytes:
+    """A DataFrame as Parquet bytes (zstd, no index), byte-identical for identical frames."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     table = pa.Table.from_pandas(df, preserve_index=False)
     sink = pa.BufferOutputStream()
     pq.write_table(table, sink, compression="zstd")
-    return atomic_write_bytes(path, sink.getvalue().to_pybytes())
+    return sink.getvalue().to_pybytes()
+
+
+def write_parquet(path: str | Path, df) -> Path:
+    """A DataFrame as Parquet (zstd, no index), byte-identical for identical frames."""
+    return atomic_write_bytes(path, parquet_bytes(df))

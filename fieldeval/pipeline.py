@@ -6,15 +6,23 @@ stage declares are hashed) and the names of upstream stages, whose outputs arriv
 ``dict[str, DataFrame | dict]``. The graph is derived from the signatures (Hamilton-style),
 not hand-wired. Each stage's outputs are stored under a key = sha256(stage name, stage
 version, fieldeval's source code, its pipeline sections, the keys of its inputs); a stage
-whose key is unchanged is loaded from the cache instead of run (DVC-style). The runner knows nothing about sprayers.
+whose key is unchanged is loaded from the cache instead of run (DVC-style). Each entry's index
+records the sha256 of its files, checked on every load, so a flipped bit, a truncated file
+or a garbled index is recomputed (with a one-line warning), never served. The runner knows
+nothing about sprayers.
 """
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import inspect
+import io
 import json
+import os
 import shutil
+import socket
+import sys
 import time
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -23,7 +31,7 @@ from typing import Any, Callable
 
 import pandas as pd
 
-from .io import dumps_json, write_json, write_parquet
+from .io import dumps_json, parquet_bytes, unique_name, write_new_file
 
 Outputs = dict[str, Any]  # table name -> DataFrame, or a JSON-able dict
 
@@ -100,34 +108,188 @@ def stage_key(s: Stage, cfg: dict, input_keys: dict[str, str]) -> str:
     return hashlib.sha256(dumps_json(payload).encode()).hexdigest()
 
 
-def _save(outputs: Outputs, folder: Path) -> None:
-    tmp = folder.with_name(folder.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    index = {}
-    for name, value in sorted(outputs.items()):
-        if isinstance(value, pd.DataFrame):
-            write_parquet(tmp / f"{name}.parquet", value)
-            index[name] = "parquet"
-        else:
-            write_json(tmp / f"{name}.json", value)
-            index[name] = "json"
-    write_json(tmp / "_index.json", index)
-    shutil.rmtree(folder, ignore_errors=True)
-    tmp.rename(folder)
+CACHE_SCHEMA = "fieldeval/cache-entry/1"
+Encoded = dict[str, tuple[str, bytes]]  # output name -> (kind "parquet" | "json", file bytes)
 
 
-def _load(folder: Path) -> Outputs | None:
-    index_path = folder / "_index.json"
-    if not index_path.is_file():
+class CacheEntryDamaged(Exception):
+    """A cache entry that exists but cannot be trusted; the message says why."""
+
+
+def warn(message: str) -> None:
+    """One line on stderr: what went wrong and what fieldeval does instead."""
+    print(f"fieldeval: {message}", file=sys.stderr, flush=True)
+
+
+def _encode(outputs: Outputs) -> Encoded:
+    """A stage's outputs as the exact bytes stored in the cache (and decoded for later stages,
+    cache or not, so a cold run, a warm run and a run without cache see the same values)."""
+    return {name: ("parquet", parquet_bytes(value)) if isinstance(value, pd.DataFrame)
+            else ("json", dumps_json(value).encode()) for name, value in sorted(outputs.items())}
+
+
+def _decode(encoded: Encoded) -> Outputs:
+    return {name: pd.read_parquet(io.BytesIO(data)) if kind == "parquet" else json.loads(data)
+            for name, (kind, data) in encoded.items()}
+
+
+def _brief(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0][:120]}" if text else type(exc).__name__
+
+
+def _read_index(folder: Path, stage_name: str, key: str) -> dict[str, dict]:
+    try:
+        raw = (folder / "_index.json").read_bytes()
+    except FileNotFoundError:
+        raise CacheEntryDamaged("_index.json is missing") from None
+    except OSError as exc:
+        raise CacheEntryDamaged(f"_index.json cannot be read: {exc.strerror}") from None
+    if not raw.strip():
+        raise CacheEntryDamaged("_index.json is empty")
+    try:
+        index = json.loads(raw)
+    except ValueError as exc:
+        raise CacheEntryDamaged(f"_index.json is not valid JSON: {_brief(exc)}") from None
+    if not (isinstance(index, dict) and index.get("schema") == CACHE_SCHEMA
+            and index.get("stage") == stage_name and index.get("key") == key
+            and isinstance(index.get("outputs"), dict)):
+        raise CacheEntryDamaged(f"_index.json is not a {CACHE_SCHEMA} index of {stage_name}/{key[:12]}")
+    return index["outputs"]
+
+
+def _load(folder: Path, stage_name: str, key: str) -> Outputs | None:
+    """A verified cache entry: None when there is none; ``CacheEntryDamaged`` when the folder
+    exists but its index is missing or garbled, or a file is missing, unreadable, differs
+    from the sha256 recorded when it was written, or fails to decode."""
+    if not folder.is_dir():
         return None
-    out: Outputs = {}
-    for name, kind in json.loads(index_path.read_text()).items():
-        if kind == "parquet":
-            out[name] = pd.read_parquet(folder / f"{name}.parquet")
-        else:
-            out[name] = json.loads((folder / f"{name}.json").read_text())
-    return out
+    encoded: Encoded = {}
+    for name, entry in sorted(_read_index(folder, stage_name, key).items()):
+        if not (isinstance(entry, dict) and entry.get("kind") in ("parquet", "json")
+                and entry.get("file") == f"{name}.{entry.get('kind')}" and isinstance(entry.get("sha256"), str)):
+            raise CacheEntryDamaged(f"_index.json has a malformed record for {name!r}")
+        try:
+            data = (folder / entry["file"]).read_bytes()
+        except FileNotFoundError:
+            raise CacheEntryDamaged(f"{entry['file']} is missing") from None
+        except OSError as exc:
+            raise CacheEntryDamaged(f"{entry['file']} cannot be read: {exc.strerror}") from None
+        if hashlib.sha256(data).hexdigest() != entry["sha256"]:
+            raise CacheEntryDamaged(f"{entry['file']} does not match its recorded sha256 "
+                                    f"({len(data)} bytes, {entry.get('bytes')} written)")
+        encoded[name] = (entry["kind"], data)
+    try:
+        return _decode(encoded)
+    except Exception as exc:  # noqa: BLE001 - any decoder failure means the entry is unusable
+        raise CacheEntryDamaged(f"an output fails to load: {_brief(exc)}") from None
+
+
+def _index_bytes(encoded: Encoded, stage_name: str, key: str) -> bytes:
+    outputs = {name: {"kind": kind, "file": f"{name}.{kind}", "sha256": hashlib.sha256(data).hexdigest(),
+                      "bytes": len(data)} for name, (kind, data) in encoded.items()}
+    return dumps_json({"schema": CACHE_SCHEMA, "stage": stage_name, "key": key, "outputs": outputs}).encode()
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:
+        return True
+    return True
+
+
+def _remove_stale_temps(stage_dir: Path, key: str) -> None:
+    """Temporary folders of this entry left by writers on this host that no longer run."""
+    prefix = f"{key}.tmp-{socket.gethostname()}-"
+    for p in stage_dir.glob(f"{key}.tmp-*"):
+        pid = p.name[len(prefix):].split("-")[0] if p.name.startswith(prefix) else ""
+        if pid.isdigit() and not _pid_alive(int(pid)):
+            shutil.rmtree(p, ignore_errors=True)
+
+
+def _discard(folder: Path) -> None:
+    """Move a damaged entry aside (atomic, so a concurrent reader never sees half of it), delete it."""
+    aside = folder.with_name(unique_name(f"{folder.name}.damaged"))
+    try:
+        os.rename(folder, aside)
+    except OSError:
+        return
+    shutil.rmtree(aside, ignore_errors=True)
+
+
+def _save(encoded: Encoded, folder: Path, stage_name: str, key: str) -> None:
+    """Store an entry: every file and an index with their sha256 go into a temporary folder
+    with a unique name, which is renamed into place in one step. When another writer got
+    there first and its entry verifies, that one is kept; a damaged one is replaced."""
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    _remove_stale_temps(folder.parent, key)
+    tmp = folder.with_name(unique_name(f"{key}.tmp-{socket.gethostname()}"))
+    try:
+        os.mkdir(tmp)  # not mkdtemp: the entry keeps the umask's mode, not 0700
+        for name, (kind, data) in encoded.items():
+            write_new_file(tmp / f"{name}.{kind}", data)
+        write_new_file(tmp / "_index.json", _index_bytes(encoded, stage_name, key))
+        for _ in range(3):
+            try:
+                os.rename(tmp, folder)
+                return
+            except OSError as exc:
+                if exc.errno not in (errno.EEXIST, errno.ENOTEMPTY):
+                    raise
+            try:
+                if _load(folder, stage_name, key) is not None:
+                    return  # a concurrent writer stored the same entry first
+            except CacheEntryDamaged:
+                _discard(folder)
+        # still contested: leave the entry to the other writers, this run keeps its own result
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+class StageCache:
+    """The stage cache of one run. Damaged entries are reported, discarded and recomputed; a
+    cache folder that cannot be used (not a folder, not writable, disk full) is reported once
+    and the run goes on without it. Never raises for anything the cache folder holds."""
+
+    def __init__(self, root: Path | None, warn: Callable[[str], None] = warn) -> None:
+        self.root, self.warn = root, warn
+        if root is not None:
+            try:
+                root.mkdir(parents=True, exist_ok=True)
+                write_new_file(root / unique_name(".probe"), b"").unlink()
+            except OSError as exc:
+                self._give_up(exc)
+
+    def _give_up(self, exc: OSError) -> None:
+        where = f": {exc.filename}" if exc.filename and str(exc.filename) != str(self.root) else ""
+        self.warn(f"cache folder {self.root} cannot be used ({exc.strerror or exc}{where}); "
+                  "running without the cache")
+        self.root = None
+
+    def load(self, stage_name: str, key: str) -> Outputs | None:
+        if self.root is None:
+            return None
+        folder = self.root / stage_name / key
+        try:
+            return _load(folder, stage_name, key)
+        except CacheEntryDamaged as exc:
+            self.warn(f"cache entry {stage_name}/{key} is damaged ({exc}); recomputing")
+            _discard(folder)
+            return None
+        except OSError as exc:  # e.g. a file where the stage folder should be
+            self.warn(f"cache entry {stage_name}/{key} cannot be read ({exc.strerror or exc}); recomputing")
+            return None
+
+    def save(self, stage_name: str, key: str, encoded: Encoded) -> None:
+        if self.root is None:
+            return
+        try:
+            _save(encoded, self.root / stage_name / key, stage_name, key)
+        except OSError as exc:
+            self._give_up(exc)
 
 
 @dataclass
@@ -140,17 +302,18 @@ class RunResult:
 
 def run_stages(stages: list[Stage], *, log: Any, log_key: str, cfg: dict, cache_dir: Path | None,
                progress: Callable[[str, str], None] | None = None) -> RunResult:
-    """Run (or load from ``cache_dir``) every stage in dependency order."""
+    """Run (or load from ``cache_dir``) every stage in dependency order. Cache entries are
+    verified on load (see :class:`StageCache`); a bad cache never stops a run."""
     outputs: dict[str, Outputs] = {}
     keys: dict[str, str] = {}
     cached: dict[str, bool] = {}
     seconds: dict[str, float] = {}
+    cache = StageCache(cache_dir)
     for s in topological(stages):
         input_keys = {"log": log_key, **{d: keys[d] for d in s.inputs}}
         key = keys[s.name] = stage_key(s, cfg, input_keys)
-        folder = cache_dir / s.name / key if cache_dir else None
         t0 = time.perf_counter()
-        loaded = _load(folder) if folder else None
+        loaded = cache.load(s.name, key)
         if loaded is not None:
             outputs[s.name], cached[s.name] = loaded, True
         else:
@@ -162,11 +325,10 @@ def run_stages(stages: list[Stage], *, log: Any, log_key: str, cfg: dict, cache_
                 kwargs["log"] = log
             if "cfg" in params:
                 kwargs["cfg"] = cfg
-            result = s.func(**kwargs)
-            if folder:
-                _save(result, folder)
-                result = _load(folder)  # what later stages see is exactly what a warm run sees
-            outputs[s.name], cached[s.name] = result, False
+            encoded = _encode(s.func(**kwargs))
+            cache.save(s.name, key, encoded)
+            # later stages see exactly what a warm run loads, with or without a cache
+            outputs[s.name], cached[s.name] = _decode(encoded), False
         seconds[s.name] = time.perf_counter() - t0
         if progress:
             progress(s.name, "cached" if cached[s.name] else f"done in {seconds[s.name]:.2f} s")

@@ -9,7 +9,7 @@ import pytest
 
 from fieldeval.detection.classical import DEFAULTS, exg_improved_detector, merge_within_gap, params_from
 from fieldeval.evaluation.detection import box_iou
-from fieldeval.stages.detect import exg_otsu_detector, make_detector
+from fieldeval.stages.detect import exg_otsu_detector, flat_ground, make_detector
 
 
 def field_image(seed: int = 0, border_plant: bool = False):
@@ -36,7 +36,8 @@ def field_image(seed: int = 0, border_plant: bool = False):
 
 def test_plain_exg_fires_on_grass_the_improved_variant_does_not():
     img, truth = field_image()
-    plain = exg_otsu_detector(merge_distance_px=30, min_area_px=40, min_exg=20)(img)
+    plain = exg_otsu_detector(min_area_px=40, min_exg=20, min_contrast_exg=30, max_vegetation_fraction=0.7,
+                              merge_distance_m=0.05, merge_min_fill=0.4, to_ground=flat_ground(0.00075))(img)
     assert len(plain) > 5                                  # the blades come out as plants
     better = exg_improved_detector(open_px=21, close_px=21, min_area_px=4000)(img)
     assert len(better) == 1

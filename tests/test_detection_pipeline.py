@@ -19,6 +19,7 @@ from fieldeval.errors import FieldevalError
 from fieldeval.logs.reader import open_log
 from fieldeval.pipeline import stage_key
 from fieldeval.stages.detect import detect as detect_stage
+from fieldeval.stages.read import read as read_stage
 from logfactory import write_tiny_log
 from test_detection_model import SMALL, synthetic
 
@@ -91,7 +92,7 @@ def test_detect_stage_with_the_cnn_is_deterministic(tmp_path, tiny_model):
     outs = []
     for _ in range(2):
         with open_log(tmp_path / "log.mcap") as log:
-            outs.append(detect_stage.func(log, cfg))
+            outs.append(detect_stage.func(read_stage.func(log, cfg), log, cfg))
     a, b = outs
     assert (a["frames"]["status"] == "ok").all() and len(a["frames"]) == 8
     assert len(a["detections"]) > 0

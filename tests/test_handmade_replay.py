@@ -43,14 +43,14 @@ pattern_length_m = 0.02
 wheel_radius_m = 0.5
 encoder_ticks_per_rev = 100000000
 [detect]
-merge_distance_px = 30.0
+merge_distance_m = 0.15
 min_area_px = 10
 [register]
 match_distance_m = 0.05
 [schedule]
 model = "delay_action"
 margin_m = 0.010
-trigger_line_px = 120
+trigger_line_frac = 0.5
 processing_time_s = 0.02
 command_latency_s = 0.005
 valve_open_s = 0.040

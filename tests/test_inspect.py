@@ -144,9 +144,9 @@ def test_cli_text_json_and_errors(gap_log, tmp_path, monkeypatch, capsys):
 
 
 def test_pipeline_topics_reads_the_shipped_pipelines():
-    from fieldeval.logs.inspect import pipelines_dirs
+    from fieldeval.config import pipelines_dir
 
-    shipped = next(d for d in pipelines_dirs() if (d / "nasir2023.toml").is_file())
+    shipped = pipelines_dir()
     topics = pipeline_topics(shipped / "nasir2023.toml")
     assert topics == roles.DEFAULT_TOPICS
     with pytest.raises(FieldevalError, match="no such file"):

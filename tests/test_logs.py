@@ -242,8 +242,9 @@ def test_log_time_order_matches_mcap_library_on_overlapping_chunks(tmp_path):
         assert sub == [r for r in ref if r[0] in ("/p1", "/p2")]
 
 
-def test_tables_are_sorted_by_header_stamp_ties_in_log_order(tmp_path):
-    """Sample time is header.stamp, which need not follow log order."""
+def test_header_stamps_that_go_back_are_dropped_and_counted(tmp_path):
+    """Sample time is header.stamp; a sample whose stamp goes back (or repeats) against the
+    ones before it in log order is a sensor fault: dropped, and counted per reason."""
     from fieldeval.logs.writer import McapLogWriter, header
 
     stamps = [5, 3, 3, 9, 1]                 # ms after t0, written at increasing log times
@@ -252,10 +253,12 @@ def test_tables_are_sorted_by_header_stamp_ties_in_log_order(tmp_path):
             w.write("/boom/pressure", "sensor_msgs/msg/FluidPressure",
                     {"header": header(T0_NS + ms * 1_000_000), "fluid_pressure": float(k), "variance": 0.0},
                     T0_NS + 10**9 + k)
+    checks: dict = {}
     with open_log(tmp_path / "s.mcap") as log:
-        p = roles.read_pressure(log)
-    assert p["t_ns"].tolist() == [T0_NS + ms * 1_000_000 for ms in (1, 3, 3, 5, 9)]
-    assert p["pressure_pa"].tolist() == [4.0, 1.0, 2.0, 0.0, 3.0]
+        p = roles.read_pressure(log, checks=checks)
+    assert p["t_ns"].tolist() == [T0_NS + ms * 1_000_000 for ms in (5, 9)]
+    assert p["pressure_pa"].tolist() == [0.0, 3.0]
+    assert checks == {"/boom/pressure": {"stamp_went_back": 3}}
 
 
 # --------------------------------------------------------------------------------------
@@ -292,19 +295,21 @@ def test_flipped_byte_in_a_chunk_is_skipped_with_exact_count(damaged_src, tmp_pa
     bad.write_bytes(data)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        with open_log(bad) as log:
+        with open_log(bad, salvage=True) as log:
             n = sum(1 for _ in log.raw_messages())
             press = roles.read_pressure(log)
             damage = log.damage
+            report = log.damage_report()
     msgs = [str(w.message) for w in caught if issubclass(w.category, LogDamageWarning)]
     assert n == sum(tiny.counts.values()) - len(lost)
-    assert len(msgs) == 1 and len(damage) == 1            # warned once per chunk, not per pass
+    assert len(msgs) == 1 and len(damage) == 1            # warned once, at open, not per pass
     assert f"{len(lost)} messages lost" in msgs[0] and f"byte {ci.chunk_start_offset}" in msgs[0]
+    assert report["messages_lost_total"] == len(lost) and report["messages_lost_exact"]
+    assert report["time_ranges_lost_ns"] == [[ci.message_start_time, ci.message_end_time]]
     lost_press = {m.log_time for m in lost if m.channel_id == _channel_id(src, "/boom/pressure")}
     assert len(press) == len(tiny.tables["pressure"]) - len(lost_press) > 0
-    with pytest.raises(FieldevalError, match="CRC mismatch|does not decompress"):
-        with open_log(bad, strict=True) as log:
-            list(log.raw_messages())
+    with pytest.raises(FieldevalError, match="damaged log: .*(CRC mismatch|does not decompress).*--salvage"):
+        open_log(bad)                                      # the default: stop, before anything is read
 
 
 def _channel_id(path, topic):
@@ -332,16 +337,16 @@ def test_truncated_file_keeps_every_complete_chunk(damaged_src, tmp_path, fracti
                     ref.append(r.log_time)
         except Exception:
             pass
-    with pytest.warns(LogDamageWarning, match=f"truncated|without a footer"):
-        log = open_log(bad)
+    with pytest.warns(LogDamageWarning, match="truncated"):
+        log = open_log(bad, salvage=True)
     with log:
         times = [t for _, t, _ in log.raw_messages()]
         assert sum(i.message_count for i in log.topics().values()) == len(times)
         frames = [(f.stamp_ns, f.data) for f in roles.iter_frames(log)] if "/camera/image/compressed" in log.topics() else []
     assert sorted(times) == sorted(ref) and times == sorted(times) and len(times) > 0
     assert frames == [(s, d) for s, _, _, d in tiny.frames[:len(frames)]]
-    with pytest.raises(FieldevalError, match="is damaged"):
-        open_log(bad, strict=True)
+    with pytest.raises(FieldevalError, match="damaged log: the file ends inside"):
+        open_log(bad)
 
 
 def test_file_cut_in_its_summary_loses_nothing(damaged_src, tmp_path):
@@ -366,8 +371,10 @@ def test_truncated_ros1_bag_and_garbage_give_clean_errors(logs, tmp_path):
         with open_log(tmp_path / "cut.bag") as log:
             list(log.raw_messages())
     (tmp_path / "junk.mcap").write_bytes(b"\x89MCAP0\r\n" + bytes(range(256)) * 3)
+    with pytest.raises(FieldevalError, match=r"junk\.mcap: damaged log: unreadable record .*nothing readable survives"):
+        open_log(tmp_path / "junk.mcap")
     with pytest.warns(LogDamageWarning):
-        with open_log(tmp_path / "junk.mcap") as log:
+        with open_log(tmp_path / "junk.mcap", salvage=True) as log:
             assert log.topics() == {} and log.start_ns is None
 
 
@@ -553,7 +560,8 @@ def test_idl_schema_falls_back_to_rosbags_definitions(tmp_path):
     from mcap.writer import Writer
 
     ts = typestore(2)
-    msg = {"header": {"stamp": {"sec": 3, "nanosec": 4}, "frame_id": "b"}, "fluid_pressure": 2.5e5, "variance": 0.0}
+    msg = {"header": {"stamp": {"sec": T0_NS // 10**9 + 3, "nanosec": 4}, "frame_id": "b"}, "fluid_pressure": 2.5e5,
+           "variance": 0.0}
     path = tmp_path / "idl.mcap"
     with open(path, "wb") as f:
         w = Writer(f)
@@ -565,13 +573,17 @@ def test_idl_schema_falls_back_to_rosbags_definitions(tmp_path):
         w.finish()
     with open_log(path) as log:
         p = roles.read_pressure(log)
-    assert p["t_ns"].tolist() == [3_000_000_004] and p["pressure_pa"].tolist() == [2.5e5]
+    assert p["t_ns"].tolist() == [T0_NS + 3_000_000_004] and p["pressure_pa"].tolist() == [2.5e5]
 
 
 def _read_everything(path):
+    try:                                          # the default opens clean or stops in one line
+        open_log(path).close()
+    except FieldevalError as exc:
+        assert "\n" not in str(exc)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", LogDamageWarning)
-        with open_log(path) as log:
+        with open_log(path, salvage=True) as log:
             for role in TABLE_ROLES:
                 if roles.resolve_roles(log)[role]:
                     read_table(log, role)

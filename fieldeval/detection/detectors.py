@@ -40,18 +40,26 @@ class ClassicalDetector:
         return self.detect(image_bgr)[:, :5]
 
 
-def classical(name: str, section: dict | None = None, scale: float = 1.0) -> ClassicalDetector:
+#: Ground size of a pixel where no camera model is given: the ARAL tobacco photos, 640 x 480
+#: under a camera about 0.8 m up (0.48 m across).
+PHOTO_METRES_PER_PX = 0.00075
+
+
+def classical(name: str, section: dict | None = None, scale: float = 1.0,
+              metres_per_px: float = PHOTO_METRES_PER_PX) -> ClassicalDetector:
     """``exg-otsu`` or ``exg-improved`` with the parameters of a pipeline ``[detect]``
-    section (default: the built-in defaults), pixel sizes times ``scale``."""
+    section (default: the built-in defaults), pixel sizes times ``scale``; ``exg-otsu``
+    merges on flat ground of ``metres_per_px`` at full size."""
     from ..config import DEFAULTS
-    from ..stages.detect import exg_otsu_detector
+    from ..stages.detect import exg_otsu_detector, flat_ground
     from .classical import exg_improved_detector, params_from
 
     sec = {**DEFAULTS["detect"], **(section or {})}
     if name == "exg-otsu":
-        p = {"merge_distance_px": sec["merge_distance_px"] * scale,
-             "min_area_px": max(1, int(round(sec["min_area_px"] * scale * scale))), "min_exg": sec["min_exg"]}
-        return ClassicalDetector(name, exg_otsu_detector(**p), p)
+        p = {k: sec[k] for k in ("min_exg", "min_contrast_exg", "max_vegetation_fraction", "merge_distance_m",
+                                 "merge_min_fill")}
+        p["min_area_px"] = max(1, int(round(sec["min_area_px"] * scale * scale)))
+        return ClassicalDetector(name, exg_otsu_detector(**p, to_ground=flat_ground(metres_per_px / scale)), p)
     if name == "exg-improved":
         p = params_from(sec, scale)
         return ClassicalDetector(name, exg_improved_detector(**p), p)

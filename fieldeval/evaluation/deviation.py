@@ -170,3 +170,65 @@ def stray_bands(plants: pd.DataFrame, bands: pd.DataFrame) -> pd.DataFrame:
     out = bands.iloc[idx].reset_index(drop=True)
     out.insert(0, "band_index", idx.astype(np.int64))
     return out
+
+
+def band_groups(plants: pd.DataFrame, bands: pd.DataFrame) -> pd.DataFrame:
+    """Which plants share a sprayed band: the connected groups of plants and own-nozzle bands
+    that overlap (a band serving two neighbours joins them; so does a chain of bands).
+
+    One row per plant (input order): ``plant_id, group, n_plants_in_group, n_bands_in_group``;
+    ``group`` is -1 for a plant no band overlaps. Zhou's d_u / d_l are defined for a plant
+    and its own band: only plants with ``n_plants_in_group == 1`` have one.
+    """
+    row, p_lo, p_hi, nozzle, b_lo, b_hi = _plants_and_bands(plants, bands)
+    n, m = len(plants), len(bands)
+    parent = np.arange(n + m)   # union-find over plants 0..n-1 and bands n..n+m-1
+
+    def find(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    touched = np.zeros(n, bool)
+    for r in np.intersect1d(row, nozzle):
+        pi = np.flatnonzero(row == r)
+        bi = np.flatnonzero(nozzle == r)
+        ia, jb = overlap_pairs(p_lo[pi], p_hi[pi], b_lo[bi], b_hi[bi])
+        touched[pi[ia]] = True
+        for a, b in zip(pi[ia], n + bi[jb]):
+            ra, rb = find(int(a)), find(int(b))
+            if ra != rb:
+                parent[max(ra, rb)] = min(ra, rb)
+    roots = np.array([find(i) for i in range(n + m)], dtype=np.int64)
+    plant_root, band_root = roots[:n], roots[n:]
+    plants_per_root = np.bincount(plant_root, minlength=n + m)
+    bands_per_root = np.bincount(band_root, minlength=n + m)
+    # groups numbered in order of their first plant (a root is its group's smallest index)
+    number = np.cumsum(np.bincount(plant_root[touched], minlength=n + m) > 0) - 1
+    group = np.where(touched, number[plant_root], -1).astype(np.int64)
+    n_plants = np.where(touched, plants_per_root[plant_root], 0).astype(np.int64)
+    n_bands = np.where(touched, bands_per_root[plant_root], 0).astype(np.int64)
+    return pd.DataFrame({"plant_id": plants["plant_id"].to_numpy(np.int64), "group": group,
+                         "n_plants_in_group": n_plants, "n_bands_in_group": n_bands})
+
+
+def shared_band_deviations(plants: pd.DataFrame, bands: pd.DataFrame, groups: pd.DataFrame) -> pd.DataFrame:
+    """The overshoot of each shared group's outer edges (mm): for a group of plants sprayed by
+    bands they share, ``d_l = min y_min - min y_start`` and ``d_u = max y_end - max y_max``
+    (Zhou Fig 4 applied to the group as one target). One row per group of >= 2 plants:
+    ``group, n_plants, n_bands, d_l_mm, d_u_mm``."""
+    row, p_lo, p_hi, nozzle, b_lo, b_hi = _plants_and_bands(plants, bands)
+    rows = []
+    shared = groups[groups["n_plants_in_group"] >= 2]
+    for g, members in shared.groupby("group", sort=True):
+        pi = members.index.to_numpy()
+        r = row[pi[0]]
+        bi = np.flatnonzero(nozzle == r)
+        lo, hi = p_lo[pi].min(), p_hi[pi].max()
+        ia, jb = overlap_pairs(p_lo[pi], p_hi[pi], b_lo[bi], b_hi[bi])
+        band = np.unique(bi[jb])
+        rows.append((int(g), len(pi), len(band), round(1000.0 * (lo - b_lo[band].min()), _MM_DECIMALS),
+                     round(1000.0 * (b_hi[band].max() - hi), _MM_DECIMALS)))
+    return pd.DataFrame(rows, columns=["group", "n_plants", "n_bands", "d_l_mm", "d_u_mm"]).astype(
+        {"group": "int64", "n_plants": "int64", "n_bands": "int64", "d_l_mm": float, "d_u_mm": float})

@@ -34,6 +34,22 @@ SETTLING_BAND = 0.02
 SETTLING_HOLD_S = 0.2
 #: A trace that starts below this fraction of P_ref begins with a start-up step (Table 7).
 STARTUP_FRACTION = 0.5
+#: Most points of a uniform time grid (the resampled pressure, a re-simulation): 10 M, about
+#: 2.8 h at 1 kHz. Spans come from the log's cleaned signals (fieldeval.logs.roles), so this
+#: only stops a span that no log of a sprayer has (an unchecked stamp far in the future)
+#: with one line instead of an allocation of gigabytes.
+MAX_GRID_POINTS = 10_000_000
+
+
+def grid_points(t0_ns: int, t1_ns: int, dt_ns: int, what: str) -> int:
+    """Number of points of the grid ``t0, t0 + dt, ... < t1`` (dt > 0); FieldevalError
+    (one line) beyond :data:`MAX_GRID_POINTS`."""
+    n = max(0, -(-(int(t1_ns) - int(t0_ns)) // int(dt_ns)))
+    if n > MAX_GRID_POINTS:
+        raise FieldevalError(f"{what}: {(t1_ns - t0_ns) / NS:.6g} s at steps of {dt_ns / NS:.6g} s is {n} "
+                             f"points, more than the {MAX_GRID_POINTS} a replay grid may have (a stamp far "
+                             "outside the log, or a rate no sensor has)")
+    return n
 
 
 def _pressure_grid(pressure: pd.DataFrame, what: str = "pressure") -> tuple[np.ndarray, np.ndarray, float]:
@@ -53,6 +69,7 @@ def _pressure_grid(pressure: pd.DataFrame, what: str = "pressure") -> tuple[np.n
         raise FieldevalError(f"{what}: pressure has non-finite values (first at t_ns={int(t[~np.isfinite(p)][0])})")
     dt_ns = int(np.median(np.diff(t)))
     fs = NS / dt_ns
+    grid_points(int(t[0]), int(t[-1]) + 1, dt_ns, what)
     grid = np.arange(t[0], t[-1] + 1, dt_ns, dtype=np.int64)
     return grid, np.interp(grid.astype(float), t.astype(float), p), fs
 
@@ -171,7 +188,10 @@ def resimulate(valves: pd.DataFrame, controller: str, p_ref_pa: float, params: B
     t1 = int(valves["t_ns"].max()) + 2 * NS if t_end_ns is None else int(t_end_ns)
     if t1 <= t0:
         raise FieldevalError(f"resimulate: end {t1} ns is not after start {t0} ns")
-    dt_ns = int(round(dt_s * NS))
+    if not (math.isfinite(dt_s) and dt_s > 0):
+        raise FieldevalError(f"resimulate: dt_s must be a positive number of seconds, got {dt_s}")
+    dt_ns = max(1, int(round(dt_s * NS)))
+    grid_points(t0, t1, dt_ns, "resimulate")
     grid = np.arange(t0, t1, dt_ns, dtype=np.int64)
     v = valves.sort_values("t_ns", kind="stable")
     if initial == "steady":

@@ -46,8 +46,10 @@ def simulate(open_frac: np.ndarray, params: BoomParams, dt_s: float = 0.001, *,
     n = a_open.shape[0]
     if (pwm is None) == (controller is None):
         raise FieldevalError("simulate: give either a pwm sequence (open loop) or a controller (closed loop)")
-    if not dt_s > 0:
-        raise FieldevalError(f"simulate: dt_s must be positive, got {dt_s}")
+    if not (math.isfinite(dt_s) and dt_s > 0):
+        raise FieldevalError(f"simulate: dt_s must be a positive number of seconds, got {dt_s}")
+    if controller is not None and not (math.isfinite(controller.rate_hz) and controller.rate_hz > 0):
+        raise FieldevalError(f"simulate: controller rate must be a positive number of Hz, got {controller.rate_hz}")
     k = np.asarray(params.nozzle_k_lpm_per_sqrt_pa, float)
     k_eff = (a_open @ k).tolist()                     # orifice sum of the open nozzles, per step
     rng = np.random.default_rng(seed)
@@ -76,7 +78,8 @@ def simulate(open_frac: np.ndarray, params: BoomParams, dt_s: float = 0.001, *,
     mode = 0
     if controller is not None:
         ctrl = CascadedController(controller)          # validates the config
-        m_ctrl = max(1, int(round(1.0 / (controller.rate_hz * dt_s))))
+        # steps per control period; more than n is one control step, like exactly n
+        m_ctrl = min(max(1, n), max(1, int(round(1.0 / (controller.rate_hz * dt_s)))))
         nn = np.zeros(n, np.int64) if n_open is None else np.asarray(n_open, np.int64)
         if nn.shape != (n,):
             raise FieldevalError(f"simulate: n_open must have {n} entries, got {nn.shape}")

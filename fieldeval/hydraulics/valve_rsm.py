@@ -191,16 +191,37 @@ def fit_rsm(df: pd.DataFrame, source: str = "valve trials") -> dict:
             "optimum": opt, "models": models}
 
 
+#: A fitted opening or closing time outside [0, this] (s) is no solenoid valve's.
+MAX_RESPONSE_S = 1.0
+
+
+def _finite_number(value, what: str, source: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise FieldevalError(f"{source}: {what} = {value!r}, expected a finite number")
+    return float(value)
+
+
 def timing_from_fit(fit: dict, voltage_v: float | None = None, initial_pulse_ms: float | None = None,
-                    hold_duty_pct: float | None = None) -> dict:
+                    hold_duty_pct: float | None = None, *, source: str = "valve fit") -> dict:
     """Y1 and Y2 (s) for the timing stage (``valve_open_s``, ``valve_close_s``) from the Y1/Y2
-    surfaces of ``fit_rsm``: at the given drive settings, by default at the fitted optimum."""
+    surfaces of ``fit_rsm`` (Eq 4): at the given drive settings, by default at the fitted
+    optimum. A non-finite coefficient or factor, or a Y1 / Y2 outside [0, MAX_RESPONSE_S],
+    is a FieldevalError naming ``source`` and the value."""
     given = {"voltage_v": voltage_v, "initial_pulse_ms": initial_pulse_ms, "hold_duty_pct": hold_duty_pct}
-    x = np.array([[fit["optimum"][f] if given[f] is None else float(given[f]) for f in FACTORS]])
-    y1 = float(predict(fit["models"]["y1_ms"]["coefficients"], x)[0])
-    y2 = float(predict(fit["models"]["y2_ms"]["coefficients"], x)[0])
-    return {"valve_open_s": y1 / 1000.0, "valve_close_s": y2 / 1000.0,
-            **{f: float(v) for f, v in zip(FACTORS, x[0])}}
+    x = np.array([[_finite_number(fit["optimum"][f], f"optimum.{f}", source) if given[f] is None
+                   else _finite_number(float(given[f]), f, source) for f in FACTORS]])
+    out = {}
+    for model, key in (("y1_ms", "valve_open_s"), ("y2_ms", "valve_close_s")):
+        coef = fit["models"][model]["coefficients"]
+        for term in TERMS:
+            _finite_number(coef[term], f"models.{model}.coefficients.{term}", source)
+        y_s = float(predict(coef, x)[0]) / 1000.0
+        if not (math.isfinite(y_s) and 0.0 <= y_s <= MAX_RESPONSE_S):
+            raise FieldevalError(f"{source}: the fit gives {model[:2].upper()} = {y_s:.6g} s at "
+                                 f"{dict(zip(FACTORS, x[0].tolist()))}; expected a response time in "
+                                 f"[0, {MAX_RESPONSE_S:g}] s")
+        out[key] = y_s
+    return {**out, **{f: float(v) for f, v in zip(FACTORS, x[0])}}
 
 
 # --------------------------------------------------------------------------- pulses

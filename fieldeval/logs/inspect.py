@@ -15,24 +15,16 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from ..errors import FieldevalError
+from ..inputs import read_input_text, require_regular_file
 from .reader import LogDamageWarning, iso_ns, open_log
 from .roles import DEFAULT_TOPICS, ROLE_TYPES, role_problem, topic_stats
 
 
-def pipelines_dirs() -> list[Path]:
-    """Where pipeline files named in log metadata are looked up: ./pipelines, then the
-    pipelines/ folder of the fieldeval checkout (fieldeval/_pipelines in a wheel)."""
-    pkg = Path(__file__).resolve().parent.parent
-    return [Path.cwd() / "pipelines", pkg / "_pipelines", pkg.parent / "pipelines"]
-
-
 def pipeline_topics(path: str | Path) -> dict[str, str]:
     """The ``[topics]`` table of a pipeline file (roles it does not name keep the defaults)."""
-    p = Path(path)
-    if not p.is_file():
-        raise FieldevalError(f"pipeline file {p}: no such file")
+    p = require_regular_file(path, "pipeline file")
     try:
-        doc = tomllib.loads(p.read_text(encoding="utf-8"))
+        doc = tomllib.loads(read_input_text(p, "pipeline file"))
     except tomllib.TOMLDecodeError as exc:
         raise FieldevalError(f"pipeline file {p}: not valid TOML ({exc})") from None
     table = doc.get("topics", {})
@@ -48,15 +40,19 @@ def pipeline_topics(path: str | Path) -> dict[str, str]:
     return {**DEFAULT_TOPICS, **table}
 
 
-def _roles_from_metadata(meta: Mapping[str, Mapping[str, str]]) -> tuple[dict[str, str], str] | None:
+def _roles_from_metadata(meta: Mapping[str, Mapping[str, str]], where: str) -> tuple[dict[str, str], str] | None:
+    """Topics of the shipped pipeline the log's metadata names (by bare name only, as
+    ``fieldeval run`` resolves it: the current folder never shadows it)."""
+    from ..config import shipped_pipeline
+
     name = meta.get("fieldeval", {}).get("pipeline")
     if not name:
         return None
-    for d in pipelines_dirs():
-        cand = d / name
-        if cand.is_file():
-            return pipeline_topics(cand), f"{name} (named in the log's fieldeval metadata)"
-    return None
+    try:
+        path = shipped_pipeline(str(name), where)
+    except FieldevalError:
+        return None
+    return pipeline_topics(path), f"{name} (named in the log's fieldeval metadata)"
 
 
 def _num(x: float) -> float | None:
@@ -66,10 +62,12 @@ def _num(x: float) -> float | None:
 def inspect_log(path: str | Path, topics: Mapping[str, str] | None = None,
                 pipeline: str | Path | None = None) -> dict[str, Any]:
     """Summary of a log: file, format, size, time span, metadata, per-topic counts / rates /
-    gaps (``topic_stats``), role status, and any damage found while reading it."""
+    gaps (``topic_stats``), role status, and the damage found when it was opened: ``damage``
+    (one line per damaged part) and ``damage_report`` (:meth:`Log.damage_report`). A damaged
+    log is inspected as far as it reads (inspect never stops on damage)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", LogDamageWarning)   # reported under "damage"
-        with open_log(path) as log:
+        with open_log(path, salvage=True) as log:
             stats = topic_stats(log)
             meta = log.metadata()
             if topics is not None:
@@ -77,7 +75,7 @@ def inspect_log(path: str | Path, topics: Mapping[str, str] | None = None,
             elif pipeline is not None:
                 bound, source = pipeline_topics(pipeline), str(pipeline)
             else:
-                found = _roles_from_metadata(meta)
+                found = _roles_from_metadata(meta, str(path))
                 bound, source = found if found else (dict(DEFAULT_TOPICS), "defaults")
             known = log.topics()
             roles = {}
@@ -103,6 +101,7 @@ def inspect_log(path: str | Path, topics: Mapping[str, str] | None = None,
                 "roles_from": source,
                 "roles": roles,
                 "damage": log.damage,
+                "damage_report": log.damage_report(),
             }
     return out
 
@@ -151,9 +150,16 @@ def format_inspection(d: Mapping[str, Any]) -> str:
     for role, v in d["roles"].items():
         extra = f" ({v['type']})" if v["status"] == "wrong type" else ""
         lines.append(f"  {role.ljust(rw)}  {v['topic'].ljust(tw)}  {v['status']}{extra}")
+    report = d.get("damage_report") or {}
     if d["damage"]:
         lines.append(f"damage ({len(d['damage'])}):")
         lines += [f"  {x}" for x in d["damage"]]
+        if report.get("damaged"):
+            exact = "" if report["messages_lost_exact"] else "at least "
+            lines.append(f"  lost: {exact}{report['messages_lost_total']} messages, {report['bytes_lost']} bytes"
+                         + (f"; topics lost entirely: {', '.join(report['topics_lost'])}" if report["topics_lost"] else "")
+                         + "; `fieldeval run --salvage` evaluates what survives")
     else:
         lines.append("damage    none found")
+    lines += [f"note      {n}" for n in report.get("notes", []) if not n.startswith("channel records")]
     return "\n".join(lines) + "\n"

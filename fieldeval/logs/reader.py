@@ -1,11 +1,14 @@
 """One reader over ROS 2 MCAP files, ROS 2 bag folders and ROS 1 bags.
 
-``open_log(path)`` returns a :class:`Log` (a context manager). MCAP files are read chunk by
-chunk (``salvage.py``): a damaged chunk or a cut-off file loses only the messages it holds,
-with a :class:`LogDamageWarning` saying how many and which log times (``strict=True`` makes
-that an error). Bags go through ``rosbags.highlevel.AnyReader`` with fieldeval's typestore
-(for the custom ``fieldeval_msgs/msg/ValveCommand``); rosbags cannot skip damage, so a bag
-that fails mid-way raises a :class:`FieldevalError` naming the last log time read.
+``open_log(path)`` returns a :class:`Log` (a context manager). Opening checks the whole
+log once: every MCAP chunk is loaded (decompression, CRC), every bag message read. A
+damaged log then raises one :class:`FieldevalError` line (what is lost, what survives, how
+to go on) unless ``salvage=True``: MCAP files are read chunk by chunk (``salvage.py``), so a
+damaged chunk or a cut-off file loses only the messages it holds, with one
+:class:`LogDamageWarning`, and ``log.damage_report()`` says exactly what was lost. Bags go
+through ``rosbags.highlevel.AnyReader`` with fieldeval's typestore (for the custom
+``fieldeval_msgs/msg/ValveCommand``); rosbags cannot skip damage, so a damaged bag raises,
+naming the last log time read.
 
 Decoded messages are the backends' own objects (mcap_ros2: ``bytes``/lists; rosbags: numpy
 arrays, ROS 1 headers with ``seq``); ``roles.py`` turns them into plain tables.
@@ -16,7 +19,10 @@ is every message.
 from __future__ import annotations
 
 import contextlib
+import copy
 import io
+import os
+import stat
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,7 +31,7 @@ from typing import IO, Any, Iterable, Iterator
 import numpy as np
 
 from ..errors import FieldevalError
-from . import salvage
+from . import salvage as salvage_mod
 
 ROS1_MAGIC = b"#ROSBAG V2.0\n"
 SQLITE_MAGIC = b"SQLite format 3\x00"
@@ -79,6 +85,11 @@ class Log:
         """One line per damaged part found so far (MCAP only; bags raise instead)."""
         return []
 
+    def damage_report(self) -> dict[str, Any]:
+        """What damage cost, JSON-ready (see :func:`damage_report_of`); all zeros for a
+        healthy log. Bags that are damaged do not open, so theirs is always healthy."""
+        return empty_damage_report(self.size_bytes)
+
     def raw_messages(self, topics: Iterable[str] | None = None, start_ns: int | None = None,
                      end_ns: int | None = None) -> Iterator[tuple[str, int, Any]]:
         """(topic, log_time_ns, serialized payload) in log-time order, without decoding: the
@@ -127,124 +138,281 @@ class Log:
 
 
 # --------------------------------------------------------------------------------------
+# damage report
+
+
+def empty_damage_report(size_bytes: int) -> dict[str, Any]:
+    """The damage report of a healthy log."""
+    return {"damaged": False, "bytes_total": int(size_bytes), "bytes_lost": 0, "messages_lost": {},
+            "messages_lost_total": 0, "messages_lost_exact": True, "messages_total": None,
+            "messages_read": None, "topics_lost": [], "time_ranges_lost_ns": [],
+            "log_start_ns": None, "log_end_ns": None, "reasons": [], "notes": []}
+
+
+def _channel_name(index: salvage_mod.McapIndex, cid: int) -> str:
+    ch = index.channels.get(cid)
+    return ch.topic if ch is not None else f"<channel {cid}, topic unknown>"
+
+
+def _lost_range(d: salvage_mod.Damage, index: salvage_mod.McapIndex) -> list[int | None]:
+    """[start_ns, end_ns] of a damaged part: its chunk's times where known, else bounded by
+    the readable data around it by file position; end None: to the (unknown) end of the
+    recording."""
+    before = [u.end_ns for u in index.units if u.offset < d.offset]
+    after = [u.start_ns for u in index.units if u.offset > d.offset]
+    start = d.start_ns if d.start_ns is not None else (max(before) + 1 if before else
+                                                       (index.start_ns or 0))
+    if d.to_end_of_file:
+        return [int(start), None]
+    end = d.end_ns if d.end_ns is not None else (min(after) - 1 if after else None)
+    return [int(start), None if end is None else int(end)]
+
+
+def _merge_ranges(ranges: list[list[int | None]]) -> list[list[int | None]]:
+    inf = 1 << 64
+    out: list[list[int | None]] = []
+    for a, b in sorted(ranges, key=lambda r: (r[0], inf if r[1] is None else r[1])):
+        if out and (out[-1][1] is None or a <= out[-1][1] + 1):
+            if out[-1][1] is not None and (b is None or b > out[-1][1]):
+                out[-1][1] = b
+        else:
+            out.append([a, b])
+    return out
+
+
+def describe_damage(d: salvage_mod.Damage, index: salvage_mod.McapIndex, size: int) -> str:
+    """One damaged part in words: where, why, what it cost."""
+    if d.to_end_of_file:
+        span = f" (a chunk of log time {iso_ns(d.start_ns)} .. {iso_ns(d.end_ns)})" if d.start_ns is not None else ""
+        part = sum((d.partial_by_channel or {}).values())
+        some = f", {part} messages seen in the cut part" if part else ""
+        return (f"{d.reason} at byte {d.offset} of {size}{span}: nothing after that byte can be read{some}; "
+                "how much of the recording followed is unknown")
+    where = f"chunk at byte {d.offset} ({d.length} bytes): {d.reason}"
+    counts, exact = (d.lost_by_channel, True) if d.lost_by_channel is not None else (d.partial_by_channel, False)
+    if not counts:
+        lost = "an unknown number of messages lost"
+    else:
+        by_topic: dict[str, int] = {}
+        for cid, n in sorted(counts.items()):
+            by_topic[_channel_name(index, cid)] = by_topic.get(_channel_name(index, cid), 0) + n
+        lost = (f"{'' if exact else 'at least '}{sum(counts.values())} messages lost ("
+                + ", ".join(f"{k} {v}" for k, v in by_topic.items()) + ")")
+    return f"{where}: {lost}, log time {iso_ns(d.start_ns)} .. {iso_ns(d.end_ns)}"
+
+
+def damage_report_of(index: salvage_mod.McapIndex, size: int) -> dict[str, Any]:
+    """What the damage found by :func:`salvage.verify` cost, JSON-ready:
+    ``damaged``; ``bytes_total``, ``bytes_lost``; ``messages_lost`` per topic (exact from
+    the chunks' message indexes, else a lower bound: ``messages_lost_exact``) and
+    ``messages_lost_total``; ``messages_total`` (what the summary promised, None without
+    one) and ``messages_read``; ``topics_lost`` (every message gone); ``time_ranges_lost_ns``
+    (merged ``[start_ns, end_ns]``, inclusive; ``end_ns`` None: from there to the end of a
+    cut recording, whose length is unknown); ``log_start_ns`` / ``log_end_ns`` (the
+    recording's span as far as known); ``reasons`` (one line per damaged part) and ``notes``
+    (what was recovered, or what is unknown without being lost)."""
+    out = empty_damage_report(size)
+    lost: dict[str, int] = {}
+    exact = True
+    for d in index.damage:
+        counts = d.lost_by_channel
+        if counts is None or d.to_end_of_file:
+            exact = False
+            counts = d.partial_by_channel or {}
+        for cid, n in counts.items():
+            lost[_channel_name(index, cid)] = lost.get(_channel_name(index, cid), 0) + n
+        out["bytes_lost"] += d.length if d.length is not None else size - d.offset
+        out["reasons"].append(describe_damage(d, index, size))
+    orphans: dict[int, int] = {}          # messages in good chunks on channels nobody defines
+    for cid, n in (index.channel_counts or {}).items():
+        if cid not in index.channels:
+            orphans[cid] = n
+            lost[_channel_name(index, cid)] = lost.get(_channel_name(index, cid), 0) + n
+    if orphans:
+        where = sorted({d.offset for d in index.damage})
+        out["reasons"].append(
+            f"{sum(orphans.values())} messages on channel{'s' if len(orphans) > 1 else ''} "
+            f"{', '.join(map(str, sorted(orphans)))} cannot be used: no readable channel record defines "
+            + ("them" if len(orphans) > 1 else "it")
+            + (f" (the records were in the damaged part at byte {', '.join(map(str, where))})" if where else ""))
+    for offset in sorted(set(index.recovered_channels.values())):
+        topics = sorted(index.channels[c].topic for c, o in index.recovered_channels.items() if o == offset)
+        out["notes"].append(f"channel records of {', '.join(topics)} were recovered from the readable part of "
+                            f"the damaged chunk at byte {offset} (no intact copy in the file)")
+    if not index.clean_end and not index.damage:
+        out["notes"].append(f"the file has no summary or footer: it ends at byte {size} at a record boundary, "
+                            "so every record in it is intact; whether the recording went on is unknown")
+    read_counts = {cid: n for cid, n in (index.channel_counts or {}).items() if cid in index.channels}
+    read_by_topic: dict[str, int] = {}
+    for cid, n in read_counts.items():
+        read_by_topic[index.channels[cid].topic] = read_by_topic.get(index.channels[cid].topic, 0) + n
+    out["messages_lost"] = dict(sorted(lost.items()))
+    out["messages_lost_total"] = sum(lost.values())
+    out["messages_lost_exact"] = exact
+    out["messages_read"] = sum(read_counts.values())
+    if index.expected_counts is not None:
+        out["messages_total"] = sum(index.expected_counts.values())
+    out["topics_lost"] = sorted(t for t, n in lost.items() if n and not read_by_topic.get(t)
+                                and not t.startswith("<channel"))
+    ranges = [_lost_range(d, index) for d in index.damage]
+    orphan_units = [u for u in index.units if set(orphans) & set(u.channel_counts or {})]
+    if orphan_units:      # the orphaned channels are lost over the span of their chunks
+        ranges.append([min(u.start_ns for u in orphan_units), max(u.end_ns for u in orphan_units)])
+    out["time_ranges_lost_ns"] = _merge_ranges(ranges)
+    starts = [t for t in [index.start_ns] + [d.start_ns for d in index.damage] if t is not None]
+    ends = [t for t in [index.end_ns] + [d.end_ns for d in index.damage] if t is not None]
+    out["log_start_ns"] = min(starts, default=None)
+    out["log_end_ns"] = max(ends, default=None)
+    out["damaged"] = bool(index.damage or orphans)
+    return out
+
+
+def _seconds(t_ns: int, t0_ns: int) -> str:
+    return f"{(t_ns - t0_ns) / 1e9:.1f}"
+
+
+def surviving_ranges_ns(report: dict[str, Any]) -> list[tuple[int, int]]:
+    """The recording's known span minus its lost time ranges."""
+    lo, hi = report["log_start_ns"], report["log_end_ns"]
+    if lo is None:
+        return []
+    out, cur = [], lo
+    for a, b in report["time_ranges_lost_ns"]:
+        if a > cur:
+            out.append((cur, min(a - 1, hi)))
+        cur = max(cur, (hi + 1) if b is None else b + 1)
+    if cur <= hi:
+        out.append((cur, hi))
+    return [(a, b) for a, b in out if a <= b]
+
+
+def short_reason(d: salvage_mod.Damage) -> str:
+    """A damaged part in a few words, for the line that stops a run."""
+    if d.to_end_of_file:
+        what = d.reason.removesuffix(" (truncated)").replace("file ends", "the file ends")
+        return f"{what.replace('a Chunk record', 'a chunk')} at byte {d.offset}"
+    return f"chunk at byte {d.offset}: {d.reason}"
+
+
+def stop_message(path: Path, report: dict[str, Any], reasons: list[str]) -> str:
+    """The one line that stops a run on a damaged log: what is wrong (``reasons``, short),
+    what is lost, what survives, and how to go on."""
+    t0 = report["log_start_ns"]
+    reasons = ", ".join(reasons + [r for r in report["reasons"] if "cannot be used" in r])
+    total, lost = report["messages_total"], report["messages_lost_total"]
+    ranges = report["time_ranges_lost_ns"]
+    open_end = any(e is None for _, e in ranges)
+    if t0 is not None and ranges:
+        end = report["log_end_ns"]
+        when = ", ".join(f"{_seconds(a, t0)}-{_seconds(b, t0)} s" if b is not None else f"from {_seconds(a, t0)} s on"
+                         for a, b in ranges) + ("" if open_end else f" of {_seconds(end, t0)} s")
+    else:
+        when = "log times unknown"
+    if total and report["messages_lost_exact"]:
+        count = f"{lost:,} of {total:,} messages ({100 * lost / total:.0f} %, {when})"
+    elif report["messages_lost_exact"]:
+        count = f"{lost:,} messages ({when})"
+    else:
+        count = f"{'at least ' + format(lost, ',') if lost else 'an unknown number of'} messages ({when})"
+    what = f"{count} are lost" + ("; the recording's original length is unknown" if open_end else "")
+    survive = surviving_ranges_ns(report)
+    if survive and report["messages_read"]:
+        keep = " and ".join(f"{_seconds(a, t0)}-{_seconds(b, t0)} s" for a, b in survive)
+        n = report["messages_read"]
+        go_on = f"rerun with --salvage to evaluate the {keep} ({n:,} message{'s' if n != 1 else ''}) that survive"
+    else:
+        go_on = "nothing readable survives"
+    lost_topics = f"; topic{'s' if len(report['topics_lost']) > 1 else ''} " + ", ".join(report["topics_lost"]) + \
+        " lost entirely" if report["topics_lost"] else ""
+    return f"{path.name}: damaged log: {reasons}; {what}{lost_topics}; {go_on}"
+
+
+# --------------------------------------------------------------------------------------
 # MCAP
 
 
 class McapLog(Log):
     format = "mcap"
 
-    def __init__(self, path: Path, strict: bool = False):
+    def __init__(self, path: Path, salvage: bool = False):
         self.path = path
-        self.strict = strict
+        self.salvage = salvage
         self.size_bytes = path.stat().st_size
-        self._file: IO[bytes] | None = open(path, "rb")
-        self._damage: dict[int, salvage.Damage] = {}
+        self._file: IO[bytes] = _open_for_reading(path)
+        self._damage: dict[int, salvage_mod.Damage] = {}
         self._decoders: dict[str, Any] = {}       # topic -> decode function
         self._factory = None
         try:
-            index = salvage.index_from_summary(self._file, self.size_bytes)
-            if index is None:
-                index = self._scan()
+            index = self._index_and_verify()
+            self._index = index
+            self._topic_channels: dict[str, list[int]] = {}
+            for cid in sorted(index.channels):
+                self._topic_channels.setdefault(index.channels[cid].topic, []).append(cid)
+            self._report = damage_report_of(index, self.size_bytes)
+            if self._report["damaged"] and not salvage:
+                raise FieldevalError(stop_message(self.path, self._report,
+                                                  [short_reason(d) for d in index.damage]))
         except BaseException:
             self._file.close()
             raise
-        self._index = index
         self.start_ns, self.end_ns = index.start_ns, index.end_ns
-        self._topic_channels: dict[str, list[int]] = {}
-        for cid in sorted(index.channels):
-            self._topic_channels.setdefault(index.channels[cid].topic, []).append(cid)
+        for d in index.damage:
+            self._damage[d.offset] = d
         self._topics: dict[str, TopicInfo] | None = None
+        if self._report["damaged"]:
+            warnings.warn(f"log {self.path} is damaged; evaluating what survives (--salvage): "
+                          + "; ".join(self._report["reasons"]), LogDamageWarning, stacklevel=3)
 
     # -- indexing ---------------------------------------------------------------------
-    def _scan(self) -> salvage.McapIndex:
-        """Index a file without a readable summary: walk it, then load every chunk once to
-        count messages and find the damaged ones (all reported now, in one warning)."""
+    def _index_and_verify(self) -> salvage_mod.McapIndex:
+        """Index from the summary, else by a scan of record headers; then load every chunk
+        once (CRC, counts, times), so that all damage is known before anything is read."""
         try:
-            index = salvage.index_by_scan(self._file, self.size_bytes)
-        except salvage.UnitError as exc:
+            index = salvage_mod.index_from_summary(self._file, self.size_bytes)
+            if index is None:
+                index = salvage_mod.index_by_scan(self._file, self.size_bytes)
+            salvage_mod.verify(self._file, index, self.size_bytes)
+        except salvage_mod.UnitError as exc:
             raise FieldevalError(f"log {self.path}: not a readable MCAP file ({exc})") from None
-        good, times = [], []
-        for unit in index.units:
-            try:
-                data = salvage.unit_records(self._file, unit)
-                msgs = salvage.parse_records(data, None, None, None,
-                                             on_channel=lambda c: index.channels.setdefault(c.id, c),
-                                             on_schema=lambda s: index.schemas.setdefault(s.id, s))
-            except Exception as exc:
-                reason = str(exc) if isinstance(exc, salvage.UnitError) else f"{type(exc).__name__}: {exc}"
-                index.damage.append(salvage.Damage(unit.offset, reason, unit.start_ns, unit.end_ns,
-                                                   salvage.message_index_counts(self._file, unit)))
-                continue
-            counts: dict[int, int] = {}
-            for t, _, cid, _ in msgs:
-                counts[cid] = counts.get(cid, 0) + 1
-            if msgs:
-                times.append((min(m[0] for m in msgs), max(m[0] for m in msgs)))
-            unit.channel_counts = counts
-            good.append(unit)
-        index.units = good
-        index.channel_counts = {}
-        for unit in good:
-            for cid, n in unit.channel_counts.items():
-                index.channel_counts[cid] = index.channel_counts.get(cid, 0) + n
-        index.start_ns = min((a for a, _ in times), default=None)
-        index.end_ns = max((b for _, b in times), default=None)
-        if index.damage:
-            self._index = index
-            for d in index.damage:
-                self._damage[d.offset] = d
-            text = self._describe_all(index)
-            if self.strict:
-                raise FieldevalError(text)
-            warnings.warn(text, LogDamageWarning, stacklevel=4)
+        except OSError as exc:
+            raise FieldevalError(f"log {self.path}: cannot be read ({exc.strerror or exc})") from None
         return index
 
-    def _describe_all(self, index: salvage.McapIndex) -> str:
-        read = sum(index.channel_counts.values())
-        parts = [self._describe(d, index) for d in index.damage]
-        return (f"log {self.path} is damaged; read {read} messages"
-                f" (log time {iso_ns(index.start_ns)} .. {iso_ns(index.end_ns)}): " + "; ".join(parts))
+    def damage_report(self) -> dict[str, Any]:
+        return copy.deepcopy(self._report)
 
-    def _describe(self, d: salvage.Damage, index: salvage.McapIndex | None = None) -> str:
-        index = index or self._index
-        where = f"{d.reason} at byte {d.offset} of {self.size_bytes}"
-        if d.to_end_of_file:
-            span = f" (a chunk of log time {iso_ns(d.start_ns)} .. {iso_ns(d.end_ns)})" if d.start_ns is not None else ""
-            return f"{where}{span}: everything after that byte is lost (message count unknown)"
-        if d.lost_by_channel is None:
-            lost = "an unknown number of messages"
-        else:
-            by_topic: dict[str, int] = {}
-            for cid, n in sorted(d.lost_by_channel.items()):
-                ch = index.channels.get(cid)
-                name = ch.topic if ch else f"channel {cid}"
-                by_topic[name] = by_topic.get(name, 0) + n
-            lost = f"{d.lost} messages lost (" + ", ".join(f"{k} {v}" for k, v in by_topic.items()) + ")"
-        return f"{where}: {lost}, log time {iso_ns(d.start_ns)} .. {iso_ns(d.end_ns)}"
+    def _describe(self, d: salvage_mod.Damage) -> str:
+        return describe_damage(d, self._index, self.size_bytes)
 
-    def _on_damage(self, unit: salvage.Unit, reason: str) -> None:
+    def _on_damage(self, unit: salvage_mod.Unit, reason: str) -> None:
+        """A chunk that verified at open but fails now (the file changed under us)."""
         if unit.offset in self._damage:
             return
-        d = salvage.Damage(unit.offset, reason, unit.start_ns, unit.end_ns,
-                           salvage.message_index_counts(self._file, unit))
+        d = salvage_mod.Damage(unit.offset, reason, unit.start_ns, unit.end_ns,
+                               salvage_mod.message_index_counts(self._file, unit), False, unit.length)
         self._damage[unit.offset] = d
-        text = f"log {self.path}: {self._describe(d)}; skipped, the rest of the log is read"
-        if self.strict:
+        text = f"log {self.path}: {self._describe(d)}; the file changed while it was read"
+        if not self.salvage:
             raise FieldevalError(text)
         warnings.warn(text, LogDamageWarning, stacklevel=4)
 
     @property
     def damage(self) -> list[str]:
-        return [self._describe(self._damage[k]) for k in sorted(self._damage)]
+        at_open = {d.offset for d in self._index.damage}
+        later = [self._describe(self._damage[k]) for k in sorted(self._damage) if k not in at_open]
+        return self._report["reasons"] + later + [n for n in self._report["notes"] if n.startswith("channel records")]
 
     # -- queries ----------------------------------------------------------------------
     def topics(self) -> dict[str, TopicInfo]:
+        """Topics with the messages that can be read; a topic whose every message was lost
+        to damage is left out (``damage_report()["topics_lost"]`` names it)."""
         if self._topics is None:
             counts = self._index.channel_counts
-            if counts is None:
-                counts = self._count_messages()
+            lost = set(self._report["topics_lost"])
             out = {}
             for topic in sorted(self._topic_channels):
+                if topic in lost:
+                    continue
                 cids = self._topic_channels[topic]
                 names = []
                 for cid in cids:
@@ -258,13 +426,6 @@ class McapLog(Log):
                 out[topic] = TopicInfo(topic, " | ".join(names), sum(counts.get(c, 0) for c in cids), ser)
             self._topics = out
         return self._topics
-
-    def _count_messages(self) -> dict[int, int]:
-        counts: dict[int, int] = {}
-        for _, cid, _ in salvage.iter_messages(self._open_file(), self._index.units, None, None, None,
-                                               self._on_damage):
-            counts[cid] = counts.get(cid, 0) + 1
-        return counts
 
     def metadata(self) -> dict[str, dict[str, str]]:
         out: dict[str, dict[str, str]] = {}
@@ -282,7 +443,7 @@ class McapLog(Log):
         f = self._open_file()
         cids = None if topics is None else {c for t in topics for c in self._topic_channels[t]}
         channels = self._index.channels
-        for t, cid, payload in salvage.iter_messages(f, self._index.units, cids, start_ns, end_ns,
+        for t, cid, payload in salvage_mod.iter_messages(f, self._index.units, cids, start_ns, end_ns,
                                                      self._on_damage):
             ch = channels.get(cid)
             if ch is None:
@@ -353,12 +514,36 @@ class RosbagsLog(Log):
             self._reader = AnyReader([path], default_typestore=self._fallback)
             self._reader.open()
         except Exception as exc:
-            raise FieldevalError(f"log {path}: not a readable {fmt} ({_one_line(exc)})") from None
+            raise FieldevalError(f"log {path}: not a readable {fmt} ({_one_line(exc)}); if it is damaged: "
+                                 "fieldeval's --salvage reads damaged MCAP files only") from None
         try:
             self._index_topics()
         except Exception as exc:     # e.g. a damaged metadata.yaml with wrong value types
             self.close()
             raise FieldevalError(f"log {path}: not a readable {fmt} ({_one_line(exc)})") from None
+        try:
+            self._verify()
+        except BaseException:
+            self.close()
+            raise
+
+    def _verify(self) -> None:
+        """Read every message once (not decoded), up front: rosbags cannot skip damage, so a
+        bag that fails part-way stops here, before any stage runs, naming the last log time
+        read; its index's message counts must match what is there."""
+        counts: dict[str, int] = {}
+        try:
+            for topic, _, _ in self.raw_messages():
+                counts[topic] = counts.get(topic, 0) + 1
+        except FieldevalError as exc:
+            raise FieldevalError(f"{self.path.name}: damaged log: {self.format} {exc}; fieldeval's --salvage reads "
+                                 "damaged MCAP files only (convert the readable part of the bag to MCAP)") from None
+        bad = [t for t, info in self._topics.items() if counts.get(t, 0) != info.message_count]
+        if bad:
+            t = bad[0]
+            raise FieldevalError(f"{self.path.name}: damaged log: {self.format} {self.path}: topic {t} holds "
+                                 f"{counts.get(t, 0)} messages, its index says {self._topics[t].message_count}; "
+                                 "fieldeval's --salvage reads damaged MCAP files only")
 
     def _index_topics(self) -> None:
         ar = self._reader
@@ -427,38 +612,67 @@ def _one_line(exc: BaseException) -> str:
 # --------------------------------------------------------------------------------------
 
 
+def _open_for_reading(path: Path) -> IO[bytes]:
+    try:
+        return open(path, "rb")
+    except OSError as exc:
+        raise FieldevalError(f"log {path}: cannot be read ({_os_reason(exc)})") from None
+
+
+def _os_reason(exc: OSError) -> str:
+    return "permission denied" if isinstance(exc, PermissionError) else (exc.strerror or type(exc).__name__)
+
+
 def detect_format(path: str | Path) -> tuple[str, Path]:
-    """("mcap" | "ros2-bag" | "ros1-bag", path to open); FieldevalError if neither."""
+    """("mcap" | "ros2-bag" | "ros1-bag", path to open); FieldevalError if neither. Only
+    regular files (and folders of them) are opened: a FIFO, socket or device is refused
+    before anything blocks on it."""
+    from ..inputs import file_kind, require_folder
+
     p = Path(path)
-    if not p.exists():
-        raise FieldevalError(f"log {p}: no such file or folder")
-    if p.is_dir():
+    try:
+        mode = os.stat(p).st_mode
+    except FileNotFoundError:
+        raise FieldevalError(f"log {p}: no such file or folder") from None
+    except OSError as exc:
+        raise FieldevalError(f"log {p}: cannot be read ({_os_reason(exc)})") from None
+    if stat.S_ISDIR(mode):
         if (p / "metadata.yaml").is_file():
-            return "ros2-bag", p
+            return "ros2-bag", require_folder(p, "log")
         raise FieldevalError(f"log {p}: not an MCAP file or ROS bag (a folder without metadata.yaml)")
+    if not stat.S_ISREG(mode):
+        raise FieldevalError(f"log {p}: is {file_kind(mode)}, not a regular file; fieldeval reads logs "
+                             "only from regular files (copy it to a file first)")
     if p.name == "metadata.yaml":
-        return "ros2-bag", p.parent
-    with open(p, "rb") as f:
-        head = f.read(16)
-    if head.startswith(salvage.MAGIC):
+        return "ros2-bag", require_folder(p.parent, "log")
+    with _open_for_reading(p) as f:
+        try:
+            head = f.read(16)
+        except OSError as exc:
+            raise FieldevalError(f"log {p}: cannot be read ({_os_reason(exc)})") from None
+    if head.startswith(salvage_mod.MAGIC):
         return "mcap", p
     if head.startswith(ROS1_MAGIC):
         if p.suffix != ".bag":
             raise FieldevalError(f"log {p}: a ROS 1 bag must be named *.bag to be read")
         return "ros1-bag", p
     if head.startswith(SQLITE_MAGIC) and p.suffix == ".db3":
+        require_folder(p.parent, "log")
         return "ros2-bag", p
     found = "an empty file" if not head else f"starts with {head[:8]!r}"
     raise FieldevalError(f"log {p}: not an MCAP file or ROS bag (no MCAP magic, no metadata.yaml, "
                          f"not a ROS 1 bag; {found})")
 
 
-def open_log(path: str | Path, strict: bool = False) -> Log:
+def open_log(path: str | Path, salvage: bool = False) -> Log:
     """Open an MCAP file, a ROS 2 bag (folder, or its .db3) or a ROS 1 .bag.
 
-    ``strict``: damaged MCAP chunks raise FieldevalError instead of being skipped with a
-    LogDamageWarning."""
+    Every chunk is checked when the log opens (one pass over the file), so damage is known
+    before anything is read: a damaged log raises one FieldevalError line saying what is
+    lost and what survives, unless ``salvage`` is true (MCAP only), which reads what
+    survives with one :class:`LogDamageWarning`; :meth:`Log.damage_report` says what was
+    lost. A damaged bag always raises."""
     fmt, p = detect_format(path)
     if fmt == "mcap":
-        return McapLog(p, strict=strict)
+        return McapLog(p, salvage=salvage)
     return RosbagsLog(p, fmt)

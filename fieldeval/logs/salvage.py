@@ -5,8 +5,12 @@ error, ``struct.error``) and cannot open a file whose footer is cut off. Here a 
 indexed either from its summary section or, when that is unreadable, by a linear scan of
 record headers (chunk payloads are skipped, not decompressed); each chunk is then loaded
 on its own (length checks, decompression, CRC), and a chunk that fails is reported as a
-:class:`Damage` and skipped. The lost messages are counted from the chunk's message-index
-records, which lie outside the chunk.
+:class:`Damage` and skipped. :func:`verify` does this for every chunk once, when the log
+opens, so all damage is known before anything is read. The lost messages are counted from
+the chunk's message-index records, which lie outside the chunk, else (a lower bound) from
+the part of the chunk that still decompresses, which also gives back schema and channel
+records that exist nowhere else. A file that ends at a record boundary without its summary
+has lost nothing that can be known.
 
 Messages come out in log-time order with ties broken by file position, through a heap
 that holds at most the chunks that overlap in time (usually one): constant memory.
@@ -65,6 +69,9 @@ class Damage:
     end_ns: int | None
     lost_by_channel: dict[int, int] | None   # None: count unknown
     to_end_of_file: bool = False   # nothing after `offset` could be read
+    length: int | None = None      # bytes of the damaged unit (None: to the end of the file)
+    #: lower bound per channel, from the records that still parse (when the exact count is unknown)
+    partial_by_channel: dict[int, int] | None = None
 
     @property
     def lost(self) -> int | None:
@@ -80,8 +87,14 @@ class McapIndex:
     channel_counts: dict[int, int] | None   # from Statistics (None: absent)
     start_ns: int | None
     end_ns: int | None
-    damage: list[Damage]                    # found while indexing (scan mode)
+    damage: list[Damage]                    # found while indexing (scan mode) or verifying
     from_summary: bool
+    #: channel id -> offset of the damaged chunk whose partly readable records gave its
+    #: channel record (only when no intact copy exists)
+    recovered_channels: dict[int, int] = field(default_factory=dict)
+    #: message counts the summary's Statistics record promised (None: no summary)
+    expected_counts: dict[int, int] | None = None
+    clean_end: bool = True                  # the file ends with a footer (False: cut at a record boundary)
 
 
 class UnitError(Exception):
@@ -146,7 +159,7 @@ def index_from_summary(f: IO[bytes], size: int) -> McapIndex | None:
         start = min((u.start_ns for u in units), default=None)
         end = max((u.end_ns for u in units), default=None)
     return McapIndex(dict(summary.schemas), dict(summary.channels), units, metadata, counts,
-                     start, end, [], True)
+                     start, end, [], True, expected_counts=counts)
 
 
 def _summary_crc_ok(f: IO[bytes], size: int) -> bool:
@@ -190,6 +203,7 @@ def index_by_scan(f: IO[bytes], size: int) -> McapIndex:
     damage: list[Damage] = []
     run: Unit | None = None
     last_chunk: Unit | None = None
+    clean_end = True
     pos = len(MAGIC)
     f.seek(0)
     if f.read(len(MAGIC)) != MAGIC:
@@ -202,8 +216,8 @@ def index_by_scan(f: IO[bytes], size: int) -> McapIndex:
         f.seek(pos)
         head = f.read(9)
         if len(head) == 0:
-            stop("file ends without a footer (truncated)")
-            break
+            clean_end = False      # cut at a record boundary (a recorder that stopped): nothing
+            break                  # known to be lost
         if len(head) < 9:
             stop("file ends inside a record header (truncated)")
             break
@@ -219,6 +233,8 @@ def index_by_scan(f: IO[bytes], size: int) -> McapIndex:
                     stop("file ends inside a Chunk record (truncated)", start, end)
                 except Exception:
                     stop("file ends inside a Chunk record (truncated)")
+            elif op == OP_MESSAGE_INDEX:
+                clean_end = False      # only an index is cut: every chunk before it is whole
             else:
                 stop(f"file ends inside a record (opcode 0x{op:02x}, truncated)")
             break
@@ -268,7 +284,7 @@ def index_by_scan(f: IO[bytes], size: int) -> McapIndex:
     units.sort(key=lambda u: (u.start_ns, u.offset))
     return McapIndex(schemas, channels, units, metadata, None,
                      min((u.start_ns for u in units), default=None),
-                     max((u.end_ns for u in units), default=None), damage, False)
+                     max((u.end_ns for u in units), default=None), damage, False, clean_end=clean_end)
 
 
 def _decompress(compression: str, payload: bytes, usize: int) -> bytes:
@@ -418,3 +434,169 @@ def iter_messages(f: IO[bytes], units: Iterable[Unit], channel_ids: set[int] | N
     while heap:
         item = heapq.heappop(heap)
         yield item[0], item[3], item[4]
+
+
+# --------------------------------------------------------------------------------------
+# integrity check: every unit loaded once, up front
+
+
+@dataclass
+class UnitContent:
+    """What a unit's records hold: messages per channel, their log-time span, and the
+    schema / channel records found among them."""
+
+    counts: dict[int, int] = field(default_factory=dict)
+    start_ns: int | None = None
+    end_ns: int | None = None
+    schemas: list[Schema] = field(default_factory=list)
+    channels: list[Channel] = field(default_factory=list)
+    complete: bool = True      # False: parsing stopped at a malformed record
+
+
+def unit_content(data: memoryview, partial: bool = False) -> UnitContent:
+    """Walk the records of a unit. ``partial``: stop quietly at the first malformed or
+    cut-off record (``complete`` False) instead of raising UnitError."""
+    out = UnitContent()
+    pos, n = 0, len(data)
+    counts = out.counts
+    lo, hi = None, None
+    unpack_rec, unpack_msg = _REC.unpack_from, _MSG.unpack_from
+    try:
+        while pos < n:
+            if pos + 9 > n:
+                raise UnitError(f"record header cut off at byte {pos} of the chunk")
+            op, length = unpack_rec(data, pos)
+            end = pos + 9 + length
+            if end > n:
+                raise UnitError(f"record at byte {pos} of the chunk runs past its end")
+            if op == OP_MESSAGE:
+                if length < _MSG.size:
+                    raise UnitError(f"message record at byte {pos} of the chunk is too short")
+                cid, _, t, _ = unpack_msg(data, pos + 9)
+                counts[cid] = counts.get(cid, 0) + 1
+                lo = t if lo is None or t < lo else lo
+                hi = t if hi is None or t > hi else hi
+            elif op in (OP_CHANNEL, OP_SCHEMA):
+                stream = ReadDataStream(io.BytesIO(bytes(data[pos + 9:end])))
+                try:
+                    rec = Channel.read(stream) if op == OP_CHANNEL else Schema.read(stream)
+                except Exception as exc:
+                    raise UnitError(f"unreadable {'channel' if op == OP_CHANNEL else 'schema'} record "
+                                    f"at byte {pos} of the chunk ({type(exc).__name__})") from None
+                (out.channels if op == OP_CHANNEL else out.schemas).append(rec)
+            elif op == 0 or OP_DATA_END < op < 0x80:
+                raise UnitError(f"unknown record opcode 0x{op:02x} at byte {pos} of the chunk")
+            pos = end
+    except UnitError:
+        if not partial:
+            raise
+        out.complete = False
+    out.start_ns, out.end_ns = lo, hi
+    return out
+
+
+def partial_unit_records(f: IO[bytes], offset: int, size: int) -> memoryview:
+    """Best effort: the records of a damaged or cut-off chunk at ``offset`` as far as they
+    decompress (no CRC check: only for counting and for schema / channel records)."""
+    f.seek(offset)
+    head = f.read(9)
+    if len(head) < 9:
+        return memoryview(b"")
+    op, length = _REC.unpack(head)
+    raw = f.read(min(length, max(0, size - offset - 9)))
+    if op != OP_CHUNK:
+        return memoryview(raw) if op == OP_MESSAGE else memoryview(b"")
+    try:
+        _, _, usize, _, compression, rlen = _chunk_head(raw)
+    except Exception:
+        return memoryview(b"")
+    body = raw[32 + len(compression.encode()) + 8:][:rlen]
+    if compression == "":
+        return memoryview(body)
+    out = bytearray()
+    try:
+        if compression == "zstd":
+            import zstandard
+
+            dobj = zstandard.ZstdDecompressor().decompressobj()
+            for i in range(0, len(body), 1 << 16):
+                out += dobj.decompress(body[i:i + (1 << 16)])
+                if len(out) > usize:
+                    break
+        elif compression == "lz4":
+            import lz4.frame
+
+            dobj = lz4.frame.LZ4FrameDecompressor()
+            for i in range(0, len(body), 1 << 16):
+                out += dobj.decompress(body[i:i + (1 << 16)])
+    except Exception:
+        pass            # keep what came out before the damage
+    return memoryview(bytes(out[:usize]))
+
+
+def verify(f: IO[bytes], index: McapIndex, size: int) -> None:
+    """Load every unit of ``index`` once (length checks, decompression, CRC) and walk its
+    records: good units get exact per-channel counts and log-time spans, schema and channel
+    records inside chunks join the index, damaged units move to ``index.damage`` (exact lost
+    counts from their message-index records when present, else a lower bound from the
+    records that still parse). ``index.channel_counts``, ``start_ns`` and ``end_ns`` then
+    describe what can be read."""
+    good: list[Unit] = []
+    damaged: list[tuple[Unit, str]] = []
+    for unit in index.units:
+        try:
+            content = unit_content(unit_records(f, unit))
+        except UnitError as exc:
+            damaged.append((unit, str(exc)))
+            continue
+        except Exception as exc:        # a library error we did not foresee: still one chunk
+            damaged.append((unit, f"{type(exc).__name__}: {exc}"))
+            continue
+        for rec in content.schemas:
+            index.schemas.setdefault(rec.id, rec)
+        for rec in content.channels:
+            index.channels.setdefault(rec.id, rec)
+        unit.channel_counts = content.counts
+        if content.counts:
+            unit.start_ns, unit.end_ns = content.start_ns, content.end_ns
+            good.append(unit)
+    for unit, reason in damaged:
+        index.damage.append(_unit_damage(f, index, unit, reason, size))
+    index.damage = [_cut_damage(f, index, d, size) if d.to_end_of_file else d for d in index.damage]
+    index.damage.sort(key=lambda d: d.offset)
+    good.sort(key=lambda u: (u.start_ns, u.offset))
+    index.units = good
+    counts: dict[int, int] = {}
+    for unit in good:
+        for cid, n in unit.channel_counts.items():
+            counts[cid] = counts.get(cid, 0) + n
+    index.channel_counts = counts
+    index.start_ns = min((u.start_ns for u in good), default=None)
+    index.end_ns = max((u.end_ns for u in good), default=None)
+
+
+def _harvest(index: McapIndex, content: UnitContent, offset: int) -> None:
+    """Schema / channel records from a damaged unit, for ids no intact record defines."""
+    for rec in content.schemas:
+        index.schemas.setdefault(rec.id, rec)
+    for rec in content.channels:
+        if rec.id not in index.channels:
+            index.channels[rec.id] = rec
+            index.recovered_channels[rec.id] = offset
+
+
+def _unit_damage(f: IO[bytes], index: McapIndex, unit: Unit, reason: str, size: int) -> Damage:
+    exact = message_index_counts(f, unit) if unit.is_chunk else None
+    content = unit_content(partial_unit_records(f, unit.offset, size), partial=True) if unit.is_chunk \
+        else UnitContent()
+    _harvest(index, content, unit.offset)
+    return Damage(unit.offset, reason, unit.start_ns, unit.end_ns, exact, False, unit.length,
+                  None if exact is not None else content.counts)
+
+
+def _cut_damage(f: IO[bytes], index: McapIndex, d: Damage, size: int) -> Damage:
+    """A file that ends inside a record: what the cut-off chunk still holds."""
+    content = unit_content(partial_unit_records(f, d.offset, size), partial=True)
+    _harvest(index, content, d.offset)
+    start = d.start_ns if d.start_ns is not None else content.start_ns
+    return Damage(d.offset, d.reason, start, d.end_ns, None, True, None, content.counts)

@@ -36,7 +36,7 @@ PAPER_SUMMARY = {
 
 DEPOSITION_COLUMNS = ["height_m", "droplets", "deposition_rate", "deposition_rate_std", "cv", "cv_std"]
 
-SUMMARY_COLUMNS = ["experiment", "n_targets", "n_correct", "correct_rate", "correct_rate_ci95",
+SUMMARY_COLUMNS = ["experiment", "n_targets", "n_not_evaluated", "n_correct", "correct_rate", "correct_rate_ci95",
                    "full_coverage_rate", "n_stray_sprays", "saving", "precision", "recall", "f1"]
 
 
@@ -97,13 +97,18 @@ def zhou2021(out_dir: Path, logs: list[str] | None, runs_dir: Path, progress: bo
         "summary": _summary_rows("zhou2021", metrics),
     }
     captions = {
-        "table1": "Descriptive statistics for spray deviation (mm), d_u and d_l pooled (Zhou et al. 2021, Table 1).",
+        "table1": "Descriptive statistics for spray deviation (mm), d_u and d_l pooled (Zhou et al. 2021, Table 1). "
+                  "plants: evaluated plants with a band of their own, the population of the statistics (n = their "
+                  "d_u and d_l values); shared_band_plants: evaluated plants whose band also served a neighbour, "
+                  "left out here (metrics.json spray_deviation.shared_bands).",
         "table1_d_u": "Spray deviation d_u (mm) per experiment.",
         "table1_d_l": "Spray deviation d_l (mm) per experiment.",
         "table1_vs_paper": "Table 1: paper versus this replay (mm).",
         "table1_onboard": "Table 1 of the machine itself: its recorded commands' surveyed stains against the "
                           "surveyed plants (mm), the measurement Zhou et al. made with a ruler.",
-        "summary": "Correct spray action, coverage, saving versus uniform spray and detection per experiment.",
+        "summary": "Correct spray action, coverage, saving versus uniform spray and detection per experiment. "
+                   "n_targets: surveyed targets the log covered (n_not_evaluated more were cut by the log's "
+                   "start, end or damage).",
     }
     columns = {"table1": TABLE1_COLUMNS, "table1_d_u": TABLE1_COLUMNS, "table1_d_l": TABLE1_COLUMNS,
                "table1_onboard": TABLE1_COLUMNS,
@@ -118,7 +123,8 @@ def zhou2021(out_dir: Path, logs: list[str] | None, runs_dir: Path, progress: bo
     devs, flows = {}, {}
     for name, (_, run_dir) in runs.items():
         dev = _table(run_dir / "tables" / "evaluate.plant_deviations.parquet")
-        if dev is not None:
+        if dev is not None:   # the population of Table 1: evaluated plants with a band of their own
+            dev = dev[dev["evaluated"] & (dev["n_plants_in_group"] <= 1)]
             devs[name] = {"d_u": dev["d_u_mm"].to_numpy(), "d_l": dev["d_l_mm"].to_numpy()}
         flow = _table(run_dir / "tables" / "control.flow.parquet")  # the model behind chemical.saving
         if flow is None or m_hydraulic(runs[name][0]) is False:

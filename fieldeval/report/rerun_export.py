@@ -26,7 +26,8 @@ def _boxes(df: pd.DataFrame, cols: tuple[str, str, str, str]) -> tuple[np.ndarra
     return a[:, [0, 1]], a[:, [2, 3]] - a[:, [0, 1]]
 
 
-def export_rerun(log_path: str | Path, run_dir: str | Path, rrd_path: str | Path, topics: dict[str, str]) -> Path:
+def export_rerun(log_path: str | Path, run_dir: str | Path, rrd_path: str | Path, topics: dict[str, str],
+                 salvage: bool = False) -> Path:
     """Write ``rrd_path`` from the log and the stage tables of a finished run in ``run_dir``."""
     import rerun as rr
 
@@ -35,7 +36,7 @@ def export_rerun(log_path: str | Path, run_dir: str | Path, rrd_path: str | Path
     dets, gts = read("detect.detections"), read("read.gt_boxes")
     rec = rr.RecordingStream("fieldeval", recording_id=f"fieldeval-{Path(log_path).name}")
     rec.save(str(rrd_path))
-    with open_log(log_path) as log:
+    with open_log(log_path, salvage=salvage) as log:
         t0 = log.start_ns or 0
         by_frame = dets.groupby("stamp_ns") if dets is not None else None
         gt_by = gts.groupby("frame_stamp_ns") if gts is not None else None

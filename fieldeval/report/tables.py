@@ -32,7 +32,8 @@ ZHOU_TABLE1: dict[str, dict[str, Any]] = {
     "E3": {"AE": 17, "ME": 35, "RMSE": 20, "ci80": [0, 28], "ci95": [-9, 29]},
 }
 
-TABLE1_COLUMNS = ["experiment", "n", "AE", "ME", "RMSE", "ci80_lo", "ci80_hi", "ci95_lo", "ci95_hi"]
+TABLE1_COLUMNS = ["experiment", "plants", "shared_band_plants", "n", "AE", "ME", "RMSE",
+                  "ci80_lo", "ci80_hi", "ci95_lo", "ci95_hi"]
 COMPARISON_COLUMNS = ["experiment", "statistic", "paper_mm", "measured_mm", "difference_mm"]
 _TABLE1_STATS = ["AE", "ME", "RMSE", "ci80_lo", "ci80_hi", "ci95_lo", "ci95_hi"]
 _WHICH = {"pooled": "pooled_mm", "d_u": "d_u_mm", "d_l": "d_l_mm"}
@@ -194,8 +195,11 @@ def _interval(s: Mapping[str, Any] | None, key: str) -> tuple[Any, Any]:
 
 
 def zhou_table1_rows(metrics_by_experiment: Mapping[str, Mapping[str, Any]], which: str) -> list[dict]:
-    """Rows of Zhou 2021 Table 1 (``experiment, n, AE, ME, RMSE, ci80_lo, ci80_hi, ci95_lo,
-    ci95_hi``, mm) from one metrics.json per experiment, in the mapping's order. ``which``:
+    """Rows of Zhou 2021 Table 1 (``experiment, plants, shared_band_plants, n, AE, ME, RMSE,
+    ci80_lo, ci80_hi, ci95_lo, ci95_hi``, mm) from one metrics.json per experiment, in the
+    mapping's order: ``plants`` evaluated plants with a band of their own (the statistics'
+    population; ``n`` counts their deviations), ``shared_band_plants`` evaluated plants that
+    shared a band with a neighbour and are left out of the statistics. ``which``:
     ``"pooled"`` (d_u and d_l together, as the paper's table), ``"d_u"`` or ``"d_l"``."""
     if which not in _WHICH:
         raise FieldevalError(f"zhou_table1_rows: which must be one of {', '.join(_WHICH)}, got {which!r}")
@@ -204,7 +208,10 @@ def zhou_table1_rows(metrics_by_experiment: Mapping[str, Mapping[str, Any]], whi
         s = _summary(metrics, exp, _WHICH[which])
         c80, c95 = _interval(s, "ci80"), _interval(s, "ci95")
         get = (lambda k: None) if s is None else s.get
-        rows.append({"experiment": str(exp), "n": 0 if s is None else get("n"), "AE": get("AE"),
+        sd = metrics.get("spray_deviation") or {}
+        rows.append({"experiment": str(exp), "plants": sd.get("n_plants_own_band"),
+                     "shared_band_plants": sd.get("n_plants_shared_band"),
+                     "n": 0 if s is None else get("n"), "AE": get("AE"),
                      "ME": get("ME"), "RMSE": get("RMSE"), "ci80_lo": c80[0], "ci80_hi": c80[1],
                      "ci95_lo": c95[0], "ci95_hi": c95[1]})
     return rows
@@ -238,15 +245,23 @@ def _section(metrics: Mapping[str, Any], name: str) -> Mapping[str, Any]:
     return s if isinstance(s, Mapping) and s.get("available") is not False else {}
 
 
+def _not_evaluated(metrics: Mapping[str, Any]) -> int | None:
+    """Surveyed targets the log could not judge (``coverage``): cut by the log's edges or damage."""
+    cov = _section(metrics, "coverage")
+    return None if not cov else int(cov["n_targets"]) - int(cov["n_evaluated"])
+
+
 def run_summary_rows(metrics_by_experiment: Mapping[str, Mapping[str, Any]]) -> list[dict]:
-    """One row per experiment: correct spray (Zhou: 525/530), full coverage, stray sprays,
+    """One row per experiment: correct spray (Zhou: 525/530) over the evaluated targets
+    (``n_not_evaluated`` more were surveyed but not covered by the log), full coverage, stray sprays,
     chemical saving (Zhou Fig 16, Nasir abstract) and detection P/R/F1 (Nasir Table 5);
     None where a section is missing or reported unavailable. Rates are fractions."""
     rows = []
     for exp, m in metrics_by_experiment.items():
         cs, ch, det = _section(m, "correct_spray"), _section(m, "chemical"), _section(m, "detection")
         rows.append({
-            "experiment": str(exp), "n_targets": cs.get("n_targets"), "n_correct": cs.get("n_correct"),
+            "experiment": str(exp), "n_targets": cs.get("n_targets"), "n_not_evaluated": _not_evaluated(m),
+            "n_correct": cs.get("n_correct"),
             "correct_rate": cs.get("rate"), "correct_rate_ci95": cs.get("rate_ci95"),
             "full_coverage_rate": cs.get("full_coverage_rate"), "n_stray_sprays": cs.get("n_stray_sprays"),
             "saving": ch.get("saving"), "precision": det.get("precision"), "recall": det.get("recall"),

@@ -76,7 +76,7 @@ def _simulate(sc: Scenario, out: Path, seed: int, length_factor: float, cam: Cam
     fx0, fx1, fy0, fy1 = fp[:, 0].min(), fp[:, 0].max(), fp[:, 1].min(), fp[:, 1].max()
     # the pipeline's trigger line is a row of the scenario's native image; a resized camera
     # keeps it at the same relative height (the same ground line)
-    trigger_line_px = rig.trigger_line_px * H / sc.camera.height_px
+    trigger_line_px = rig.trigger_line_frac * H
 
     seeds = layout(sc.field, rig, fy1 + sc.field.lead_m, rng["layout"], length_factor)
     run_m = max(s.y_m + 0.7 * s.diameter_m for s in seeds) + sc.field.tail_m

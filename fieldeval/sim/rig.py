@@ -40,7 +40,7 @@ class Rig:
     topics: dict
     schedule_model: str
     margin_m: float
-    trigger_line_px: float
+    trigger_line_frac: float
     processing_time_s: float
     command_latency_s: float
     valve_open_s: float
@@ -99,7 +99,7 @@ def load_rig(pipeline_file: str) -> Rig:
         topics={**DEFAULT_TOPICS, **cfg.get("topics", {})},
         schedule_model=str(get("schedule", "model")),
         margin_m=float(get("schedule", "margin_m")),
-        trigger_line_px=float(get("schedule", "trigger_line_px")),
+        trigger_line_frac=float(get("schedule", "trigger_line_frac")),
         processing_time_s=float(get("schedule", "processing_time_s")),
         command_latency_s=float(get("schedule", "command_latency_s")),
         valve_open_s=float(get("schedule", "valve_open_s")),

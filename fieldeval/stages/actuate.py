@@ -7,6 +7,10 @@ Q = Q_n sqrt(P / P_n) at the boom pressure P, taken from the log's pressure topi
 nominal pressure when the log has none). The boom hydraulics under the pressure controller
 (the pressure a *different* valve sequence would have caused) belong to the hydraulics
 model; this stage uses the recorded pressure for both sequences.
+
+Events are kept inside the span in which the boom pose is known (``localize``'s ``span``):
+flow is cut where its droplets would land after the span ends, so no band and no volume
+rests on a pose the log does not have; what was cut is counted in ``summary``.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
+from ..hydraulics.replay import grid_points
 from ..pipeline import stage
 
 NS = 1_000_000_000
@@ -25,6 +30,18 @@ def valve_events(intervals: pd.DataFrame, p: dict) -> pd.DataFrame:
     t_off = intervals["t_close_ns"].to_numpy("int64") + round((p["command_latency_s"] + p["valve_close_s"]) * NS)
     ev = pd.DataFrame({"nozzle": intervals["nozzle"].to_numpy("int64"), "t_on_ns": t_on, "t_off_ns": t_off})
     return ev[ev["t_off_ns"] > ev["t_on_ns"]].reset_index(drop=True)
+
+
+def clip_events_to_span(events: pd.DataFrame, span: dict, flight_s: float) -> tuple[pd.DataFrame, dict]:
+    """Flow intervals cut to ``[span start, span end - flight_s]`` (droplets must land while
+    the pose is known); events left empty are dropped. Returns the events and the counts."""
+    last_off = span["end_ns"] - round(flight_s * NS)
+    on = np.maximum(events["t_on_ns"].to_numpy("int64"), span["start_ns"])
+    off = np.minimum(events["t_off_ns"].to_numpy("int64"), last_off)
+    cut = (on != events["t_on_ns"].to_numpy("int64")) | (off != events["t_off_ns"].to_numpy("int64"))
+    keep = off > on
+    out = events.assign(t_on_ns=on, t_off_ns=off)[keep].reset_index(drop=True)
+    return out, {"n_events_clipped_to_span": int((cut & keep).sum()), "n_events_outside_span": int((~keep).sum())}
 
 
 def orifice_flow_lpm(pressure_pa: np.ndarray, q_nominal_lpm: float, p_nominal_pa: float) -> np.ndarray:
@@ -39,6 +56,7 @@ def flow_series(events: pd.DataFrame, n_nozzles: int, pressure: pd.DataFrame | N
     Broadcast spraying = every nozzle open over the same stretch, at the same pressure.
     """
     step = int(round(NS / p["flow_grid_hz"]))
+    grid_points(t_start_ns, t_end_ns + step, step, "actuate flow series")
     t = np.arange(t_start_ns, t_end_ns + step, step, dtype=np.int64)
     if pressure is not None and len(pressure):
         pres = np.interp(t.astype(float), pressure["t_ns"].to_numpy(float), pressure["pressure_pa"].to_numpy(float))
@@ -56,6 +74,7 @@ def event_volume_l(events: pd.DataFrame, pressure: pd.DataFrame | None, p: dict)
     """Volume of each event (l): the orifice flow integrated over its open interval (1 ms steps)."""
     out = np.zeros(len(events))
     for k, (on, off) in enumerate(zip(events["t_on_ns"], events["t_off_ns"])):
+        grid_points(on, off, 1_000_000, "actuate event volume")
         t = np.linspace(on, off, max(2, int((off - on) / 1e6) + 1))
         if pressure is not None and len(pressure):
             pres = np.interp(t, pressure["t_ns"].to_numpy(float), pressure["pressure_pa"].to_numpy(float))
@@ -66,20 +85,24 @@ def event_volume_l(events: pd.DataFrame, pressure: pd.DataFrame | None, p: dict)
     return out
 
 
-@stage(version=1, sections=("rig", "actuate"))
-def actuate(schedule: dict, read: dict, cfg) -> dict:
+@stage(version=2, sections=("rig", "actuate"))
+def actuate(schedule: dict, read: dict, localize: dict, cfg) -> dict:
     """Valve events and volumes for the replay (``events``) and the recorded commands
-    (``recorded_events``), and the flow series of the replay over the spraying stretch."""
+    (``recorded_events``), both inside the pose span, the flow series of the replay over
+    the spraying stretch, and what the span cut (``summary``)."""
     p = cfg["actuate"]
     pressure = read.get("pressure")
-    events = valve_events(schedule["intervals"], p)
+    flight_s = cfg["rig"]["nozzle_height_m"] / p["droplet_speed_m_s"]
+    events, summary = clip_events_to_span(valve_events(schedule["intervals"], p), localize["span"], flight_s)
     events["volume_l"] = event_volume_l(events, pressure, p)
     out = {"events": events}
     if "recorded_intervals" in read:
-        rec = valve_events(read["recorded_intervals"], p)
+        rec, rec_summary = clip_events_to_span(valve_events(read["recorded_intervals"], p), localize["span"], flight_s)
         rec["volume_l"] = event_volume_l(rec, pressure, p)
         out["recorded_events"] = rec
+        summary["recorded"] = rec_summary
     if len(events):
         out["flow"] = flow_series(events, cfg["_n_nozzles"], pressure, p,
                                   int(events["t_on_ns"].min()), int(events["t_off_ns"].max()))
+    out["summary"] = summary
     return out

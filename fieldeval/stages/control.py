@@ -20,6 +20,8 @@ from ..hydraulics import plant, replay
 from ..sim.hydraulics import with_relief
 from ..pipeline import stage
 
+NS = 1_000_000_000
+
 
 def intervals_to_states(intervals: pd.DataFrame, n_nozzles: int) -> pd.DataFrame:
     """Valve-state table (``t_ns, open_0 .. open_{N-1}``, one row per change) from open intervals."""
@@ -59,8 +61,12 @@ def control(read: dict, schedule: dict, cfg) -> dict:
     intervals = schedule["intervals"]
     out: dict = {"metrics": metrics}
     if len(intervals):
+        # broadcast over the same stretch as the orifice model: from the first command until
+        # the last valve has closed (last close + t_e + Y2), not a second beyond it
+        act = cfg["actuate"]
+        t_end_ns = int(intervals["t_close_ns"].max()) + round((act["command_latency_s"] + act["valve_close_s"]) * NS)
         volume = replay.sprayed_volume_l(intervals_to_states(intervals, cfg["_n_nozzles"]), p_ref, params,
-                                         controller=c["volume_controller"], seed=seed)
+                                         controller=c["volume_controller"], t_end_ns=t_end_ns, seed=seed)
         out["flow"] = volume.pop("flow")
         metrics["replayed_volume"] = {**volume, "controller": c["volume_controller"]}
     return out

@@ -12,9 +12,10 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from ..evaluation import agreement, detection, deviation, stats
+from ..evaluation import agreement, coverage, deviation, detection, stats
 from ..pipeline import stage
 from .actuate import event_volume_l
+from .footprint import boom_track
 
 NS = 1_000_000_000
 
@@ -115,36 +116,82 @@ def registration_quality(plants: pd.DataFrame, odo: pd.DataFrame, gt_plants: pd.
     return out
 
 
-def spray_accuracy(plants: pd.DataFrame, bands: pd.DataFrame, seed: int, n_boot: int) -> tuple[pd.DataFrame, dict]:
+def spray_accuracy(plants: pd.DataFrame, bands: pd.DataFrame, evaluated: np.ndarray, seed: int,
+                   n_boot: int) -> tuple[pd.DataFrame, dict]:
     """Per-plant d_u / d_l of ``bands`` (Zhou Fig 4), their Table 1 statistics and the
-    correct-spray rate: ``(plant deviations, {"spray_deviation", "correct_spray"})``."""
+    correct-spray rate: ``(plant deviations, {"spray_deviation", "correct_spray"})``.
+
+    Only the ``evaluated`` plants (see :mod:`fieldeval.evaluation.coverage`) are counted.
+    d_u / d_l are Zhou's quantities for a plant and *its own* band, so their statistics
+    cover the plants whose band serves them alone; plants sharing a band with neighbours
+    are summarised apart (``shared_bands``: the overshoot of each group's outer edges).
+    A band that overlaps no plant of its row, evaluated or not, is a stray spray.
+    """
     dev = deviation.plant_deviations(plants, bands)
-    return dev, {"spray_deviation": stats.spray_deviation_metrics(dev, seed=seed, n_boot=n_boot),
-                 "correct_spray": stats.correct_spray(dev, deviation.stray_bands(plants, bands))}
+    groups = deviation.band_groups(plants, bands)
+    dev = dev.assign(evaluated=evaluated, group=groups["group"].to_numpy(),
+                     n_plants_in_group=groups["n_plants_in_group"].to_numpy())
+    judged = dev[dev["evaluated"]]
+    own = judged[judged["n_plants_in_group"] <= 1]
+    shared_plants = judged[judged["n_plants_in_group"] >= 2]
+    groups = groups.assign(evaluated=np.asarray(evaluated, bool))
+    all_judged = groups.groupby("group")["evaluated"].transform("all").to_numpy(bool)
+    whole_groups = groups[(groups["n_plants_in_group"] >= 2).to_numpy() & all_judged]
+    shared = deviation.shared_band_deviations(plants, bands, whole_groups)
+    spray_dev = stats.spray_deviation_metrics(own, seed=seed, n_boot=n_boot)
+    spray_dev.update({
+        "n_plants_evaluated": int(len(judged)),
+        "n_plants_own_band": int(own["sprayed"].sum()),
+        "n_plants_shared_band": int(len(shared_plants)),
+        "shared_bands": {"n_groups": int(len(shared)), "n_plants": int(shared["n_plants"].sum()),
+                         "n_bands": int(shared["n_bands"].sum()),
+                         **stats.spray_deviation_metrics(shared, seed=seed, n_boot=n_boot)},
+    })
+    return dev, {"spray_deviation": spray_dev,
+                 "correct_spray": stats.correct_spray(judged, deviation.stray_bands(plants, bands))}
 
 
-def onboard_truth(plants: pd.DataFrame, stains: pd.DataFrame, seed: int, n_boot: int) -> dict:
+def onboard_truth(plants: pd.DataFrame, stains: pd.DataFrame, evaluated: np.ndarray, seed: int, n_boot: int) -> dict:
     """What the machine itself did in the field, from the surveyed stains of its recorded
     commands (Zhou measured these with a ruler): deviations and correct-spray rate."""
     bands = stains.assign(t_on_ns=0, t_off_ns=0)[["nozzle", "t_on_ns", "t_off_ns", "y_start_m", "y_end_m"]]
-    return spray_accuracy(plants, bands, seed, n_boot)[1]
+    return spray_accuracy(plants, bands, evaluated, seed, n_boot)[1]
 
 
-def data_quality(read: dict, detect: dict, register: dict) -> dict:
+def plant_coverage(read: dict, detect: dict, localize: dict, cfg: dict) -> pd.DataFrame:
+    """Which surveyed plants this log can judge (:mod:`fieldeval.evaluation.coverage`), on the
+    boom track the footprint uses (true pose, or the odometry as the field frame)."""
+    _, t, y, _ = boom_track(read, localize, cfg["rig"]["nozzle_height_m"])
+    pose = read.get("gt_pose")
+    x = pose["x_m"].to_numpy(float) if pose is not None and len(pose) >= 2 else np.zeros(len(t))
+    frames = detect["frames"]
+    lost = (read.get("damage") or {}).get("time_ranges_lost_ns", [])
+    return coverage.plant_coverage(read["gt_plants"], t, y, x, localize["span"],
+                                   frames.loc[frames["status"] == "ok", "stamp_ns"].to_numpy(),
+                                   localize["camera"], cfg["schedule"]["margin_m"], lost)
+
+
+def data_quality(read: dict, detect: dict, localize: dict, register: dict, schedule: dict, actuate: dict) -> dict:
     frames = detect["frames"]
     skipped = frames[frames["status"] != "ok"]
     ts = read["topic_stats"]
     return {
         "roles_found": read["roles_found"],
-        "topics": {row["topic"]: {k: row[k] for k in ts.columns if k != "topic"} for _, row in ts.iterrows()},
+        "topics": {row["topic"]: {k: None if pd.isna(row[k]) else row[k] for k in ts.columns if k != "topic"}
+                   for _, row in ts.iterrows()},   # <NA>: a declared topic without messages
         "frames": {"n": int(len(frames)), "n_decoded": int(len(frames) - len(skipped)),
                    "skipped": {str(k): int(v) for k, v in skipped["status"].value_counts().sort_index().items()}},
         "detections": int(len(detect["detections"])),
         "registered_plants": int(len(register["plants"])),
+        "detections_outside_encoder_span": localize["camera"]["n_detections_outside_encoder_span"],
+        "pose_span_ns": [localize["span"]["start_ns"], localize["span"]["end_ns"]],
+        "commands": {**schedule["summary"], **actuate["summary"]},
+        "damage": read.get("damage", {"damaged": False}),
+        "signal_checks": read.get("signal_checks", {}),
     }
 
 
-@stage(version=1, sections=("pipeline", "rig", "actuate", "evaluate"))
+@stage(version=2, sections=("pipeline", "rig", "schedule", "actuate", "evaluate"))
 def evaluate(read: dict, detect: dict, localize: dict, register: dict, schedule: dict, actuate: dict,
              footprint: dict, control: dict, deposition: dict, cfg) -> dict:
     """``metrics`` (the deterministic part of metrics.json) and ``plant_deviations``."""
@@ -153,14 +200,18 @@ def evaluate(read: dict, detect: dict, localize: dict, register: dict, schedule:
     metrics: dict = {}
     out: dict = {}
     if "gt_plants" in read:
-        out["plant_deviations"], accuracy = spray_accuracy(read["gt_plants"], footprint["bands"], seed,
-                                                           p["bootstrap_samples"])
+        out["coverage"] = plant_coverage(read, detect, localize, cfg)
+        metrics["coverage"] = coverage.coverage_summary(out["coverage"])
+        evaluated = out["coverage"]["evaluated"].to_numpy(bool)
+        out["plant_deviations"], accuracy = spray_accuracy(read["gt_plants"], footprint["bands"], evaluated,
+                                                           seed, p["bootstrap_samples"])
         metrics.update(accuracy)
         metrics["spray_deviation"]["pose_source"] = footprint["pose_source"]["source"]
     else:
         reason = "the log has no ground-truth plant extents (role gt_plants)"
         metrics["spray_deviation"] = _unavailable(reason)
         metrics["correct_spray"] = _unavailable(reason)
+        metrics["coverage"] = _unavailable(reason)
     metrics["chemical"] = chemical(actuate, read, cfg["actuate"], cfg["_n_nozzles"])
     hydraulic = control["metrics"].get("replayed_volume")
     if cfg["actuate"]["volume_model"] == "hydraulics" and hydraulic and metrics["chemical"].get("available", True):
@@ -180,13 +231,14 @@ def evaluate(read: dict, detect: dict, localize: dict, register: dict, schedule:
     if "gt_stains" in read and "recorded_bands" in footprint:
         metrics["footprint_check"] = stains_check(footprint["recorded_bands"], read["gt_stains"])
     if "gt_stains" in read and "gt_plants" in read:
-        metrics["onboard"] = onboard_truth(read["gt_plants"], read["gt_stains"], seed, p["bootstrap_samples"])
+        metrics["onboard"] = onboard_truth(read["gt_plants"], read["gt_stains"], evaluated, seed,
+                                           p["bootstrap_samples"])
     if "gt_plants" in read:
         metrics["registration"] = registration_quality(register["plants"], localize["odometry"],
                                                        read["gt_plants"], read.get("gt_pose"))
     else:
         metrics["registration"] = {"n_plants": int(len(register["plants"]))}
     metrics["registration"]["n_late_commands"] = int(schedule["commands"]["late"].sum())
-    metrics["data_quality"] = data_quality(read, detect, register)
+    metrics["data_quality"] = data_quality(read, detect, localize, register, schedule, actuate)
     out["metrics"] = metrics
     return out

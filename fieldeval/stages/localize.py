@@ -26,16 +26,58 @@ def odometry(wheels: pd.DataFrame, wheel_radius_m: float) -> pd.DataFrame:
 
 
 def distance_at(odo: pd.DataFrame, t_ns) -> np.ndarray:
-    """s(t) by linear interpolation between encoder samples (held outside their span)."""
+    """s(t) by linear interpolation between encoder samples (held outside their span: callers
+    that may ask outside it check :func:`encoder_span_ns` first)."""
     return np.interp(np.asarray(t_ns, dtype=np.float64), odo["t_ns"].to_numpy(np.float64), odo["s_m"].to_numpy())
 
 
+def encoder_span_ns(odo: pd.DataFrame) -> tuple[int, int]:
+    """First and last encoder stamp: the only times at which the vehicle pose is known."""
+    t = odo["t_ns"].to_numpy("int64")
+    return int(t[0]), int(t[-1])
+
+
 def speed_at(odo: pd.DataFrame, t_ns, window_s: float) -> np.ndarray:
-    """Mean encoder speed (m/s) over the ``window_s`` before each time (causal)."""
+    """Mean encoder speed (m/s) over the ``window_s`` before each time (causal).
+
+    Where fewer than ``window_s / 2`` of encoder history precede ``t`` (the first frames of
+    a log, when camera and encoders start together), the window that follows ``t`` is used
+    instead: an on-board system would wait for it, and a speed of 0 from a window of zero
+    length is no estimate. Outside the encoder span, or where the usable window is shorter
+    than ``window_s / 2``, the speed is unknown: NaN, never a floor value.
+    """
     t = np.asarray(t_ns, dtype=np.float64)
-    t0 = np.maximum(t - window_s * 1e9, float(odo["t_ns"].iloc[0]))
-    dt = np.maximum((t - t0) / 1e9, 1e-9)
-    return (distance_at(odo, t) - distance_at(odo, t0)) / dt
+    first, last = (float(v) for v in encoder_span_ns(odo))
+    w = window_s * 1e9
+    t0 = np.maximum(t - w, first)
+    t1 = t.copy()
+    short = (t1 - t0) < w / 2
+    t1 = np.where(short, np.minimum(t0 + w, last), t1)
+    dt = t1 - t0
+    v = (distance_at(odo, t1) - distance_at(odo, t0)) / np.maximum(dt / 1e9, 1e-9)
+    unknown = (t < first) | (t > last) | (dt < w / 2)
+    return np.where(unknown, np.nan, v)
+
+
+def ground_to_image(cfg: dict, K: np.ndarray) -> np.ndarray:
+    """3x3 homography [u, v, 1] ~ H [x, y, 1] from the ground (vehicle frame, m) to the image
+    (px) of the pipeline's camera model: Nasir Eq 1-5, or Zhou's constant scale r_p."""
+    rig, loc = cfg["rig"], cfg["localize"]
+    if loc["camera_model"] == "pixel_per_mm":
+        k = loc["pixels_per_mm"] * 1000.0   # px per m
+        return np.array([[k, 0.0, K[0, 2] - k * rig["camera_x_m"]],
+                         [0.0, -k, K[1, 2] + k * rig["camera_y_m"]], [0.0, 0.0, 1.0]])
+    R = geometry.camera_rotation(np.radians(rig["camera_tilt_deg"]))
+    C = geometry.camera_centre(rig["camera_height_m"], rig["camera_x_m"], rig["camera_y_m"])
+    return geometry.ground_to_image_homography(K, R, C)
+
+
+def camera_view_m(cfg: dict, K: np.ndarray, width_px: int, height_px: int) -> dict[str, float]:
+    """The hull of the ground the camera sees, relative to the boom (vehicle frame, m)."""
+    image = pd.DataFrame({"x_min_px": [-0.5], "x_max_px": [width_px - 0.5],
+                          "y_min_px": [-0.5], "y_max_px": [height_px - 0.5]})
+    g = boxes_to_vehicle_frame(image, cfg, K).iloc[0]
+    return {k: float(g[k]) for k in ("x_min_m", "x_max_m", "y_near_m", "y_far_m")}
 
 
 def camera_intrinsics(cfg: dict, camera_info: dict | None) -> tuple[np.ndarray, int, int]:
@@ -73,10 +115,24 @@ def boxes_to_vehicle_frame(det: pd.DataFrame, cfg: dict, K: np.ndarray) -> pd.Da
                          "y_near_m": gy.min(axis=1), "y_far_m": gy.max(axis=1)})
 
 
-@stage(version=1, sections=("rig", "localize", "detect", "schedule"))
+def pose_span_ns(read: dict, odo: pd.DataFrame) -> dict[str, int]:
+    """The span in which the boom pose is known: the encoder span, intersected with the
+    ground-truth pose's span when the log has one (the footprint then uses that pose).
+    Commands, bands and volumes outside it are clipped or excluded, never placed by
+    holding the last known pose (DESIGN.md, "Trust at the edges")."""
+    start, end = encoder_span_ns(odo)
+    pose = read.get("gt_pose")
+    if pose is not None and len(pose) >= 2:
+        start, end = max(start, int(pose["t_ns"].iloc[0])), min(end, int(pose["t_ns"].iloc[-1]))
+    return {"start_ns": start, "end_ns": end}
+
+
+@stage(version=2, sections=("rig", "localize", "detect", "schedule"))
 def localize(detect: dict, read: dict, cfg) -> dict:
-    """Ground boxes of all detections (vehicle frame relative to the boom, and odometry
-    frame ``s``), plus the odometry table ``s(t)``."""
+    """Ground boxes of the detections in frames inside the encoder span (vehicle frame
+    relative to the boom, and odometry frame ``s``), the odometry table ``s(t)``, the span
+    in which the boom pose is known (``span``) and the camera's image size and ground view
+    (``camera``)."""
     rig = cfg["rig"]
     odo = odometry(read["wheels"], rig["wheel_radius_m"])
     K, width, height = camera_intrinsics(cfg, read.get("camera_info"))
@@ -98,5 +154,12 @@ def localize(detect: dict, read: dict, cfg) -> dict:
         "s_far_m": s_boom + ground["y_far_m"].to_numpy(),
         "speed_m_s": speed_at(odo, det["stamp_ns"], cfg["schedule"]["speed_window_s"]),
     })
-    valid = np.isfinite(out[["x_min_m", "y_near_m"]].to_numpy()).all(axis=1)
-    return {"ground_detections": out[valid].reset_index(drop=True), "odometry": odo}
+    first, last = encoder_span_ns(odo)
+    stamps = out["stamp_ns"].to_numpy("int64")
+    in_span = (stamps >= first) & (stamps <= last)
+    valid = np.isfinite(out[["x_min_m", "y_near_m"]].to_numpy()).all(axis=1) & in_span
+    camera = {"width_px": width, "height_px": height, "view_m": camera_view_m(cfg, K, width, height),
+              "ground_to_image": ground_to_image(cfg, K).tolist(),
+              "n_detections_outside_encoder_span": int((~in_span).sum())}
+    return {"ground_detections": out[valid].reset_index(drop=True), "odometry": odo,
+            "span": pose_span_ns(read, odo), "camera": camera}

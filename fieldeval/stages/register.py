@@ -4,7 +4,8 @@ Detections are joined frame by frame to the plant already seen whose ground box 
 overlap most, or whose centre is nearest (below ``match_distance_m``), in the odometry frame. Each plant is assigned to the nozzle whose
 zone holds its centre (Nasir Fig 4: zone boundaries halfway between nozzles). The decision
 frame ("trigger") is the first untruncated observation whose near edge has crossed Zhou's
-reference line (image row ``trigger_line_px``); the extent used for timing is the median
+reference line (the image row at ``trigger_line_frac`` of the image height from the top, so
+the line stays where it is on the ground whatever the image size); the extent used for timing is the median
 of the observations up to and including it, so the replay stays causal.
 """
 
@@ -84,7 +85,7 @@ def _plant_record(obs: pd.DataFrame, trigger_line_px: float) -> dict:
     }
 
 
-@stage(version=1, sections=("rig", "register", "schedule"))
+@stage(version=2, sections=("rig", "register", "schedule"))
 def register(localize: dict, cfg) -> dict:
     """Registered plants: ``plant_key`` (0..n-1 in order of first sight), extents in the
     odometry frame, nozzle, and the trigger observation."""
@@ -96,11 +97,12 @@ def register(localize: dict, cfg) -> dict:
     if len(gd) == 0:
         return {"plants": pd.DataFrame(columns=cols), "track_of_detection": pd.DataFrame(columns=["det_id", "track"])}
     track = associate(gd, params["match_distance_m"])
+    trigger_line_px = cfg["schedule"]["trigger_line_frac"] * localize["camera"]["height_px"]
     records = []
     for t, obs in gd.assign(track=track).groupby("track", sort=True):
         if len(obs) < params["min_observations"]:
             continue
-        records.append(_plant_record(obs.sort_values("frame_index"), cfg["schedule"]["trigger_line_px"]))
+        records.append(_plant_record(obs.sort_values("frame_index"), trigger_line_px))
     plants = pd.DataFrame(records)
     if len(plants):
         plants = plants.sort_values(["first_frame", "s_near_m"]).reset_index(drop=True)

@@ -18,6 +18,13 @@ at t reaches the ground as spray at t + t_e + Y1 + h/v_d):
   reaches the nozzle) and stays open T = L/v (Eq 7), with no latency compensation.
 
 Overlapping commands on one nozzle are merged into one open interval.
+
+Edges of the log (DESIGN.md, "Trust at the edges"): a decision whose speed is unknown (NaN
+from :func:`~fieldeval.stages.localize.speed_at`) or below ``MIN_TIMING_SPEED_M_S`` cannot be
+timed and is skipped, counted in ``summary``, never scheduled at a floor speed. Commands are
+kept inside the span in which the boom pose is known: one that would open only after the
+spray could still land inside it is dropped, one that would close later is closed early
+enough for its last droplets to land inside it; both are counted.
 """
 
 from __future__ import annotations
@@ -29,25 +36,32 @@ from ..pipeline import stage
 from .localize import distance_at, speed_at
 
 NS = 1_000_000_000
+#: Below this encoder speed (m/s) a delay (Zhou Eq 6) is no timing: the vehicle stands still.
+MIN_TIMING_SPEED_M_S = 0.01
 
 
-def delay_action_times(plants: pd.DataFrame, odo: pd.DataFrame, p: dict, nozzle_height_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """Open and close command times (ns) of Zhou's delay/action model (Eq 6-7, see module doc)."""
+def delay_action_times(plants: pd.DataFrame, odo: pd.DataFrame, p: dict,
+                       nozzle_height_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Open and close command times (ns) of Zhou's delay/action model (Eq 6-7, see module
+    doc), and the speed (m/s) they rest on: the encoder speed at the decision frame."""
     t_c = plants["trigger_stamp_ns"].to_numpy(np.float64)
-    v = np.maximum(plants["trigger_speed_m_s"].to_numpy(float), 1e-3)
+    v = plants["trigger_speed_m_s"].to_numpy(float)
     s_boom = distance_at(odo, t_c)
     y_near = plants["s_near_m"].to_numpy() - s_boom
     y_far = plants["s_far_m"].to_numpy() - s_boom
     flight = nozzle_height_m / p["droplet_speed_m_s"]
-    t_open = t_c + ((y_near - p["margin_m"]) / v - p["valve_open_s"] - flight - p["command_latency_s"]) * NS
-    t_close = t_c + ((y_far + p["margin_m"]) / v - p["valve_close_s"] - flight - p["command_latency_s"]) * NS
+    with np.errstate(divide="ignore", invalid="ignore"):   # v = 0 or NaN: skipped by the caller
+        t_open = t_c + ((y_near - p["margin_m"]) / v - p["valve_open_s"] - flight - p["command_latency_s"]) * NS
+        t_close = t_c + ((y_far + p["margin_m"]) / v - p["valve_close_s"] - flight - p["command_latency_s"]) * NS
     t_open = np.maximum(t_open, t_c + p["processing_time_s"] * NS)
     t_close = np.maximum(t_close, t_open + p["min_open_s"] * NS)
-    return t_open, t_close
+    return t_open, t_close, v
 
 
-def distance_trigger_times(plants: pd.DataFrame, odo: pd.DataFrame, p: dict) -> tuple[np.ndarray, np.ndarray]:
-    """Nasir Eq 6-7: open at the first encoder sample (after processing) with d <= L/2, open for L/v."""
+def distance_trigger_times(plants: pd.DataFrame, odo: pd.DataFrame,
+                           p: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Nasir Eq 6-7: open at the first encoder sample (after processing) with d <= L/2, open
+    for L/v; also returns v (m/s), the encoder speed at the open command."""
     t_enc = odo["t_ns"].to_numpy(np.float64)
     s_enc = odo["s_m"].to_numpy()
     t_ready = plants["trigger_stamp_ns"].to_numpy(np.float64) + p["processing_time_s"] * NS
@@ -59,9 +73,10 @@ def distance_trigger_times(plants: pd.DataFrame, odo: pd.DataFrame, p: dict) -> 
     i_ready = np.searchsorted(t_enc, t_ready, side="left")
     i = np.minimum(np.maximum(i_dist, i_ready), len(t_enc) - 1)
     t_open = t_enc[i]
-    v = np.maximum(speed_at(odo, t_open, p["speed_window_s"]), 1e-3)
-    t_close = t_open + np.maximum(length / v, p["min_open_s"]) * NS
-    return t_open, t_close
+    v = speed_at(odo, t_open, p["speed_window_s"])
+    with np.errstate(divide="ignore", invalid="ignore"):   # v = 0 or NaN: skipped by the caller
+        t_close = t_open + np.maximum(length / v, p["min_open_s"]) * NS
+    return t_open, t_close, v
 
 
 def merge_intervals(cmds: pd.DataFrame) -> pd.DataFrame:
@@ -82,24 +97,46 @@ def merge_intervals(cmds: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=["nozzle", "t_open_ns", "t_close_ns", "n_plants"]).astype("int64")
 
 
-@stage(version=1, sections=("rig", "schedule"))
+def clip_to_span(t_open: np.ndarray, t_close: np.ndarray, span: dict, land_after_close_s: float):
+    """Keep commands inside the pose span: ``(t_open, t_close, keep, clipped)``. A command
+    that opens at or after the last moment its spray could land in the span is dropped
+    (``keep`` False); one whose spray would land after the span closes that much earlier."""
+    last_close = span["end_ns"] - land_after_close_s * NS
+    keep = (t_open < last_close) & (t_close > span["start_ns"])
+    clipped = keep & (t_close > last_close)
+    return np.maximum(t_open, span["start_ns"]), np.minimum(t_close, last_close), keep, clipped
+
+
+@stage(version=2, sections=("rig", "schedule"))
 def schedule(register: dict, localize: dict, cfg) -> dict:
-    """Commands per plant (``commands``) and the merged valve intervals (``intervals``)."""
+    """Commands per plant (``commands``), the merged valve intervals (``intervals``) and the
+    count of decisions skipped, dropped or clipped at the edges (``summary``)."""
     plants = register["plants"]
     p = cfg["schedule"]
     odo = localize["odometry"]
     if len(plants) == 0:
-        t_open = t_close = np.zeros(0)
+        t_open = t_close = v = np.zeros(0)
     elif p["model"] == "delay_action":
-        t_open, t_close = delay_action_times(plants, odo, p, cfg["rig"]["nozzle_height_m"])
+        t_open, t_close, v = delay_action_times(plants, odo, p, cfg["rig"]["nozzle_height_m"])
     else:
-        t_open, t_close = distance_trigger_times(plants, odo, p)
+        t_open, t_close, v = distance_trigger_times(plants, odo, p)
     t_ready = plants["trigger_stamp_ns"].to_numpy(np.float64) + p["processing_time_s"] * NS if len(plants) else t_open
+    timed = np.isfinite(v) & (v >= MIN_TIMING_SPEED_M_S) & np.isfinite(t_open) & np.isfinite(t_close)
+    land_s = p["command_latency_s"] + p["valve_close_s"] + cfg["rig"]["nozzle_height_m"] / p["droplet_speed_m_s"]
+    t_open_c, t_close_c, in_span, clipped = clip_to_span(np.where(timed, t_open, 0.0), np.where(timed, t_close, 0.0),
+                                                         localize["span"], land_s)
+    keep = timed & in_span
     commands = pd.DataFrame({
-        "plant_key": plants["plant_key"].to_numpy("int64"),
-        "nozzle": plants["nozzle"].to_numpy("int64"),
-        "t_open_ns": np.round(t_open).astype("int64"),
-        "t_close_ns": np.round(t_close).astype("int64"),
-        "late": t_open <= t_ready + 0.5,  # clamped to the end of processing: the spray starts late
+        "plant_key": plants["plant_key"].to_numpy("int64")[keep],
+        "nozzle": plants["nozzle"].to_numpy("int64")[keep],
+        "t_open_ns": np.round(t_open_c[keep]).astype("int64"),
+        "t_close_ns": np.round(t_close_c[keep]).astype("int64"),
+        "late": (t_open <= t_ready + 0.5)[keep],  # clamped to the end of processing: the spray starts late
+        "clipped_to_span": clipped[keep],
     })
-    return {"commands": commands, "intervals": merge_intervals(commands[["nozzle", "t_open_ns", "t_close_ns"]])}
+    summary = {"n_plants": int(len(plants)), "n_commands": int(keep.sum()),
+               "n_skipped_unknown_speed": int((~timed).sum()),
+               "n_dropped_outside_span": int((timed & ~in_span).sum()),
+               "n_clipped_to_span": int((keep & clipped).sum())}
+    return {"commands": commands, "intervals": merge_intervals(commands[["nozzle", "t_open_ns", "t_close_ns"]]),
+            "summary": summary}
