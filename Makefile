@@ -13,10 +13,12 @@ setup: $(BIN)/python
 	$(BIN)/pip install -q --disable-pip-version-check torch==2.13.0
 	$(BIN)/pip install -q --disable-pip-version-check -c constraints.txt -e ".[test]"
 
-# The main job: replay and evaluate every committed sample log, then regenerate reports/.
+# The main job: replay and evaluate every committed sample log into out/<log name>/, then
+# make the paper tables and figures into out/reports/ from those runs (--runs out: every
+# stage comes from the runs' caches, no log is replayed twice).
 demo: setup
 	$(BIN)/fieldeval run sample_logs/*.mcap --out out --quiet
-	$(BIN)/fieldeval tables --out out/reports --quiet
+	$(BIN)/fieldeval tables --runs out --out out/reports --quiet
 
 test:
 	$(BIN)/python -m pytest -q

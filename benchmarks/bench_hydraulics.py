@@ -47,9 +47,10 @@ def main() -> None:
 
     from fieldeval.hydraulics import experiments
     from fieldeval.hydraulics.control import make_controller
-    from fieldeval.hydraulics.plant import PA_PER_PSI, BoomParams, open_count, valve_opening
+    from fieldeval.hydraulics.boom import BoomParams, open_count, valve_opening
     from fieldeval.hydraulics.replay import resimulate
     from fieldeval.hydraulics.simulate import simulate
+    from fieldeval.units import PA_PER_PSI
 
     p = BoomParams()
     p_ref = 20 * PA_PER_PSI

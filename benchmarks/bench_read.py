@@ -20,7 +20,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 
 from logfactory import convert_log  # noqa: E402
 
-from fieldeval.logs import open_log, roles  # noqa: E402
+from fieldeval.logs import images, open_log  # noqa: E402
 from fieldeval.logs.writer import McapLogWriter, header  # noqa: E402
 
 T0 = 1_700_000_000_000_000_000
@@ -75,7 +75,7 @@ def main() -> None:
         def frames(path):
             def run():
                 with open_log(path) as log:
-                    return sum(1 for _ in roles.iter_frames(log, topic))
+                    return sum(1 for _ in images.iter_frames(log, topic))
             return run
 
         def raw(path):
@@ -94,7 +94,7 @@ def main() -> None:
         def jpeg_decode():
             with open_log(src) as log:
                 n = 0
-                for fr in roles.iter_frames(log, topic):
+                for fr in images.iter_frames(log, topic):
                     cv2.imdecode(np.frombuffer(fr.data, np.uint8), cv2.IMREAD_COLOR)
                     n += 1
                 return n
@@ -107,7 +107,7 @@ def main() -> None:
 
         with open_log(src) as log:           # memory held while iterating: one chunk, not the log
             tracemalloc.start()
-            for _ in roles.iter_frames(log, topic):
+            for _ in images.iter_frames(log, topic):
                 pass
             peak = tracemalloc.get_traced_memory()[1]
             tracemalloc.stop()

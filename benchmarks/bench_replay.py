@@ -35,14 +35,14 @@ def one_core() -> None:
 def decode_only(log_path: Path, reduction: int) -> tuple[int, float]:
     import numpy as np
 
-    from fieldeval.logs import roles
+    from fieldeval.logs import images
     from fieldeval.logs.reader import open_log
     from fieldeval.stages.detect import decode_frame
 
     t0 = time.perf_counter()
     n = 0
     with open_log(log_path) as log:
-        for frame in roles.iter_frames(log, "/camera/image/compressed"):
+        for frame in images.iter_frames(log, "/camera/image/compressed"):
             img = decode_frame(frame, reduction)
             n += img is not None and bool(np.any(img[:1, :1] >= 0))
     return n, time.perf_counter() - t0
@@ -84,7 +84,7 @@ def main() -> None:
     duration_s = float(info["duration_s"])
     print(f"log: {log.name}: {info['n_frames']} frames, {duration_s:.1f} s, {log.stat().st_size / 1e6:.1f} MB")
 
-    from fieldeval.logs import roles
+    from fieldeval.logs import images
     from fieldeval.logs.reader import open_log
     from fieldeval.run import pipeline_for_log
     from fieldeval.stages.detect import decode_reduction_for
@@ -92,7 +92,7 @@ def main() -> None:
 
     with open_log(log) as lg:
         params = load_pipeline(pipeline_for_log(lg, None))["detect"]
-        reduction = decode_reduction_for(next(roles.iter_frames(lg, "/camera/image/compressed")), params)
+        reduction = decode_reduction_for(next(images.iter_frames(lg, "/camera/image/compressed")), params)
     n_full, t_full = decode_only(log, 1)
     n_dec, t_dec = decode_only(log, reduction)
     t0 = time.perf_counter()

@@ -13,7 +13,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
-from fieldeval.spray import droplets, flight, hits, metrics, plant, sweep  # noqa: E402
+from fieldeval.spray import canopy, droplets, flight, hits, metrics, sweep  # noqa: E402
 
 
 def best_of(fn, repeats: int = 3) -> float:
@@ -27,10 +27,10 @@ def best_of(fn, repeats: int = 3) -> float:
 
 def main() -> None:
     t = time.perf_counter()
-    dense = plant.procedural_cabbage(0)
+    dense = canopy.procedural_cabbage(0)
     t_gen = time.perf_counter() - t
     t = time.perf_counter()
-    cloud = plant.prepare_cloud(dense, 0.002)
+    cloud = canopy.prepare_cloud(dense, 0.002)
     t_down = time.perf_counter() - t
     t = time.perf_counter()
     index = hits.build_index(cloud, spacing_m=0.002)

@@ -12,7 +12,7 @@ from ``--init``, ``--minutes`` cap; its own validation split is again whole scen
 Predictions on the held-out fold are pooled over folds and scored once (P, R, F1 at each
 detector's operating point; mAP@50, mAP@50:95 with pycocotools).
 
-Usage: python benchmarks/detector_real_data.py [--data ../shared/data/aral-tobacco]
+Usage: python benchmarks/detector_real_data.py [--data $FIELDEVAL_SHARED_DATA/aral-tobacco]
        [--folds 3] [--minutes 30] [--epochs 300] [--only-fold K] [--init MODEL]
        [--no-cnn | --no-classical] [--train k=v,...] [--augment k=v,...] [--out results.json]
 Long: ~20 min on 2 cores for 3 folds with ``--init models/nasir2023_sim.pt`` (early stops);
@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import os
 import sys
 import time
 import warnings
@@ -96,7 +97,9 @@ def score(samples, dets, conf):
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "aral-tobacco"))
+    shared = os.environ.get("FIELDEVAL_SHARED_DATA") or str(ROOT.parent / "shared" / "data")
+    ap.add_argument("--data", default=str(Path(shared) / "aral-tobacco"),
+                    help="the ARAL photos (default: $FIELDEVAL_SHARED_DATA/aral-tobacco, else ../shared/data/aral-tobacco)")
     ap.add_argument("--folds", type=int, default=3)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--minutes", type=float, default=30.0)

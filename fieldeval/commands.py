@@ -107,12 +107,16 @@ def _f(x, digits: int = 1) -> str:
 def cmd_tables(args: argparse.Namespace) -> int:
     from .report.papers import PAPERS, build_paper_tables
 
+    if args.logs and not args.paper:
+        raise FieldevalError("--logs needs --paper (zhou2021 or nasir2023): the logs stand in for that paper's "
+                             "sample logs, e.g. --paper zhou2021 --logs e1.mcap e2.mcap e3.mcap")
     papers = [args.paper] if args.paper else list(PAPERS)
     for paper in papers:
         out = Path(args.out) / paper if args.out else Path("reports") / paper
         written = build_paper_tables(paper, out, logs=args.logs, runs_dir=args.runs,
-                                     progress=not args.quiet)
-        print(f"fieldeval tables: {paper}: wrote {len(written)} files to {out}")
+                                     progress=not args.quiet, timings=args.timings)
+        print(f"fieldeval tables: {paper}: wrote {len(written)} files to {out} "
+              f"({sum(p.suffix == '.png' for p in written)} figures; tables as .md, .tex, .csv and tables.json)")
     return 0
 
 
@@ -120,7 +124,13 @@ def add_subcommands(sub) -> None:
     p = sub.add_parser("run", help="replay and evaluate one or more logs",
                        description="Re-run detection, localization, registration, nozzle timing, valve "
                                    "response and footprint over each log and evaluate it against its ground "
-                                   "truth. Writes OUT/metrics.json (OUT/<log name>/metrics.json for several logs).")
+                                   "truth. Writes OUT/metrics.json (OUT/<log name>/metrics.json for several logs); "
+                                   "docs/metrics.md explains every figure in it.",
+                       epilog="example:\n"
+                              "  fieldeval run sample_logs/zhou2021_E3.mcap --out out/zhou2021_E3\n"
+                              "  fieldeval run sample_logs/*.mcap --out out -j 2\n"
+                              "  fieldeval run my_bag/ --pipeline pipelines/zhou2021.toml --out out/my_bag\n"
+                              "  fieldeval run cut.mcap --salvage --out out/cut")
     p.add_argument("logs", nargs="+", metavar="LOG", help="MCAP file, ROS 2 bag folder or ROS 1 .bag file")
     p.add_argument("--pipeline", help="pipeline file (default: the one the log names in its metadata)")
     p.add_argument("--out", default="out", help="output folder (default: %(default)s)")
@@ -139,11 +149,22 @@ def add_subcommands(sub) -> None:
     t = sub.add_parser("tables", help="regenerate the papers' tables and figures",
                        description="Regenerate paper-style tables (Markdown, LaTeX, CSV, tables.json) and "
                                    "figures. With no arguments: every paper, on the committed sample logs, "
-                                   "into reports/.")
+                                   "into reports/ (bit for bit the committed files: nothing timed goes there). "
+                                   "docs/metrics.md defines every column.",
+                       epilog="example:\n"
+                              "  fieldeval tables --runs out                 # reuse `fieldeval run sample_logs/*.mcap --out out`\n"
+                              "  fieldeval tables --paper zhou2021 --logs e1.mcap e2.mcap e3.mcap --out my_reports\n"
+                              "  fieldeval tables --paper nasir2023 --out my_reports --timings")
     t.add_argument("--paper", choices=["zhou2021", "nasir2023"], help="only this paper")
     t.add_argument("--out", help="output folder (default: reports/)")
     t.add_argument("--logs", nargs="+", metavar="LOG",
-                   help="logs to use instead of the sample logs (zhou2021: one per experiment, in order E1 E2 E3)")
-    t.add_argument("--runs", help="folder for the runs' outputs and caches (default: a cache under the output folder)")
-    t.add_argument("-q", "--quiet", action="store_true")
+                   help="with --paper: logs to use instead of the sample logs (zhou2021: one per experiment, "
+                        "in order E1 E2 E3)")
+    t.add_argument("--runs", metavar="DIR",
+                   help="replay each log into DIR/<log name>, as `fieldeval run LOGS --out DIR` does, reusing "
+                        "what a run left there (its stage cache) (default: OUT/.runs/<paper>)")
+    t.add_argument("--timings", action="store_true",
+                   help="also time the detectors (nasir2023 table5_fps: frames/s, wall clock, differs between "
+                        "runs; never written into the committed reports/ by default)")
+    t.add_argument("-q", "--quiet", action="store_true", help="no progress per log")
     t.set_defaults(func=cmd_tables)

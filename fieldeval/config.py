@@ -25,8 +25,8 @@ from typing import Any
 import jsonschema
 
 from .errors import FieldevalError
-from .logs.msgdefs import schemas_dir
 from .logs.roles import DEFAULT_TOPICS
+from .resources import models_dir, pipelines_dir, schemas_dir
 
 #: Values used where a pipeline file is silent. Sections follow the data flow.
 DEFAULTS: dict[str, dict[str, Any]] = {
@@ -81,12 +81,6 @@ DEFAULTS: dict[str, dict[str, Any]] = {
                 "relief_nozzles": 2.0},
     "evaluate": {"detection_iou": 0.5, "bootstrap_samples": 2000, "command_tolerance_s": 0.05},
 }
-
-
-def pipelines_dir() -> Path:
-    """The pipelines shipped with fieldeval (the repository's pipelines/, reached through the
-    package's ``_pipelines`` link, which a wheel bundles)."""
-    return Path(__file__).resolve().parent / "_pipelines"
 
 
 @lru_cache(maxsize=1)
@@ -218,11 +212,6 @@ def _read_text(path: Path, what: str) -> str:
         raise FieldevalError(f"{what} cannot be read ({exc.strerror or type(exc).__name__})") from None
 
 
-def models_dir() -> Path:
-    """The repository's models/ folder (the committed detector model)."""
-    return Path(__file__).resolve().parent.parent / "models"
-
-
 def _resolve_model(pipeline: Path, text: str, detect: dict) -> dict[str, str]:
     """``[detect].model`` of a ``cnn`` pipeline as an absolute path plus its sha256
     (``model_sha256``), so the detect stage's cache key changes whenever the model file
@@ -244,7 +233,8 @@ def _resolve_model(pipeline: Path, text: str, detect: dict) -> dict[str, str]:
     try:
         sha = file_sha256(found)
     except OSError as exc:
-        raise FieldevalError(f"{where}: model file {found} cannot be read ({exc.strerror or type(exc).__name__})") from None
+        raise FieldevalError(f"{where}: model file {found} cannot be read "
+                             f"({exc.strerror or type(exc).__name__})") from None
     return {"model": str(found.resolve()), "model_sha256": sha}
 
 
@@ -259,7 +249,8 @@ def _timing_from_fit(pipeline: Path, text: str, section: str, fit_file: str) -> 
     if not fit_path.exists():
         raise FieldevalError(f"{where}: {fit_path} does not exist (make it with `fieldeval valve fit LOG --json FILE`)")
     if not fit_path.is_file():
-        raise FieldevalError(f"{where}: {fit_path} is not a regular file (expected a `fieldeval valve fit --json` result)")
+        raise FieldevalError(f"{where}: {fit_path} is not a regular file "
+                             "(expected a `fieldeval valve fit --json` result)")
     fit_text = _read_text(fit_path, f"{where}: {fit_path}")
     try:
         fit = json.loads(fit_text)
@@ -322,7 +313,3 @@ def shipped_pipeline(name: str, where: str) -> Path:
                              f"(shipped: {known}); pass --pipeline FILE")
     return cand.resolve()
 
-
-def stage_params(cfg: dict, sections: tuple[str, ...]) -> dict[str, Any]:
-    """The parts of a resolved pipeline a stage depends on (what its cache key hashes)."""
-    return {s: cfg[s] for s in sections}

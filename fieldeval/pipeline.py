@@ -313,11 +313,12 @@ def run_stages(stages: list[Stage], *, log: Any, log_key: str, cfg: dict, cache_
         input_keys = {"log": log_key, **{d: keys[d] for d in s.inputs}}
         key = keys[s.name] = stage_key(s, cfg, input_keys)
         t0 = time.perf_counter()
+        off = [sec for sec in s.sections if isinstance(cfg.get(sec), dict) and cfg[sec].get("enabled") is False]
         loaded = cache.load(s.name, key)
         if loaded is not None:
             outputs[s.name], cached[s.name] = loaded, True
         else:
-            if progress:
+            if progress and not off:
                 progress(s.name, "running")
             kwargs = {d: outputs[d] for d in s.inputs}
             params = inspect.signature(s.func).parameters
@@ -331,5 +332,6 @@ def run_stages(stages: list[Stage], *, log: Any, log_key: str, cfg: dict, cache_
             outputs[s.name], cached[s.name] = _decode(encoded), False
         seconds[s.name] = time.perf_counter() - t0
         if progress:
-            progress(s.name, "cached" if cached[s.name] else f"done in {seconds[s.name]:.2f} s")
+            progress(s.name, f"off ([{off[0]}].enabled = false)" if off else
+                     "cached" if cached[s.name] else f"done in {seconds[s.name]:.2f} s")
     return RunResult(outputs, keys, cached, seconds)

@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -50,6 +49,7 @@ import pandas as pd
 from mcap.writer import CompressionType
 from mcap_ros2.writer import Writer as Ros2Writer
 
+from conftest import aral_tobacco_dir
 from fieldeval.logs.msgdefs import msgdef_text
 
 REPO = Path(__file__).resolve().parents[1]
@@ -94,21 +94,6 @@ def zhou_rig() -> dict:
     return rig
 
 
-def shared_data_dir() -> Path:
-    """``$FIELDEVAL_SHARED_DATA`` if set, else ``<repo>/../shared/data``."""
-    env = os.environ.get("FIELDEVAL_SHARED_DATA")
-    return Path(env) if env else REPO.parent / "shared" / "data"
-
-
-def tobacco_dir() -> Path:
-    return shared_data_dir() / "aral-tobacco"
-
-
-def tobacco_photos_available() -> bool:
-    d = tobacco_dir()
-    return (d / "images").is_dir() and (d / "labels").is_dir() and any((d / "images").glob("*.jpg"))
-
-
 def yolo_boxes(label_file: Path, width_px: int, height_px: int) -> list[Box]:
     """YOLO ``class cx cy w h`` (normalized) lines -> pixel boxes, clipped to the image."""
     boxes = []
@@ -127,7 +112,7 @@ def yolo_boxes(label_file: Path, width_px: int, height_px: int) -> list[Box]:
 def tobacco_photos(step: int = PHOTO_STEP, n: int = N_PHOTOS) -> tuple[list[Path], list[np.ndarray], list[list[Box]]]:
     """A fixed choice of the shared photos (sorted, every ``step``-th, the first ``n``):
     (paths, BGR images, label boxes in pixels)."""
-    d = tobacco_dir()
+    d = aral_tobacco_dir()
     paths = sorted((d / "images").glob("*.jpg"))[::step][:n]
     images, boxes = [], []
     for p in paths:
@@ -419,7 +404,7 @@ def write_tobacco_log(path: str | Path, *, step: int = PHOTO_STEP, n_photos: int
     15 fps, plants in view in the first frame (``write_field_log`` defaults)."""
     paths, images, boxes = tobacco_photos(step, n_photos)
     if not paths:
-        raise FileNotFoundError(f"no photos under {tobacco_dir() / 'images'}")
+        raise FileNotFoundError(f"no photos under {aral_tobacco_dir() / 'images'}")
     log = write_field_log(path, images, boxes, **kwargs)
     log.extra["photos"] = [p.name for p in paths]
     return log

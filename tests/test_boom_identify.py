@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from fieldeval.hydraulics.plant import BoomParams
+from fieldeval.hydraulics.boom import BoomParams
 from fieldeval.sim.table4_bench import simulate_table4_bench
 
 

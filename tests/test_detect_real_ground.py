@@ -4,12 +4,10 @@ ground through the camera model, no merge across soil; bad frames skipped and co
 from __future__ import annotations
 
 import importlib
-import os
 from pathlib import Path
 
 import cv2
 import numpy as np
-import pandas as pd
 import pytest
 
 from fieldeval import geometry
@@ -226,16 +224,8 @@ def test_reduction_is_chosen_per_frame_from_its_own_header(tmp_path):
 # real photos
 
 
-def aral() -> Path:
-    env = os.environ.get("FIELDEVAL_SHARED_DATA")
-    base = Path(env) if env else Path(__file__).resolve().parents[1].parent / "shared" / "data"
-    return base / "aral-tobacco"
-
-
-def test_real_bare_soil_gives_no_boxes_and_plants_are_found():
-    data = aral()
-    if not (data / "images").is_dir():
-        pytest.skip(f"real photos absent: {data} (set FIELDEVAL_SHARED_DATA)")
+def test_real_bare_soil_gives_no_boxes_and_plants_are_found(aral_tobacco):
+    data = aral_tobacco
     import sys
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
     import classical_real_ground as bench

@@ -7,7 +7,9 @@ import cv2
 import numpy as np
 import pytest
 
-from fieldeval.detection.classical import DEFAULTS, exg_improved_detector, merge_within_gap, params_from
+from fieldeval.detection.classical import (DEFAULTS, exg_improved_detector, ground_metres_per_px,
+                                          ground_scaled_detector, merge_within_gap, params_from)
+from fieldeval.errors import FieldevalError
 from fieldeval.evaluation.detection import box_iou
 from fieldeval.stages.detect import exg_otsu_detector, flat_ground, make_detector
 
@@ -60,14 +62,14 @@ def test_gap_merge_joins_the_leaves_of_one_plant_but_not_plants_cut_by_the_borde
     out = merge_within_gap(boxes, 20, 640, 480)
     assert out.tolist() == [[100, 100, 200, 150, 15], [0, 120, 90, 160, 7]]
     assert len(merge_within_gap(boxes, 5, 640, 480)) == 3
-    # a plant split in two leaves 12 px apart comes out as one box
+    # a plant split into a leaf and a smaller one 12 px apart comes out as one box
     img = np.full((480, 640, 3), (70, 100, 140), np.uint8)
     cv2.ellipse(img, (290, 240), (40, 22), 0, 0, 360, (60, 200, 90), -1)
-    cv2.ellipse(img, (382, 240), (40, 22), 0, 0, 360, (60, 200, 90), -1)
+    cv2.ellipse(img, (372, 240), (30, 16), 0, 0, 360, (60, 200, 90), -1)
     p = dict(open_px=9, close_px=0, min_area_px=1000, max_texture=0, merge_gap_px=0)
     assert len(exg_improved_detector(**p)(img)) == 2
     one = exg_improved_detector(**{**p, "merge_gap_px": 20})(img)
-    assert len(one) == 1 and box_iou(one[:, :4], np.array([[250, 218, 423, 263]], float))[0, 0] > 0.9
+    assert len(one) == 1 and box_iou(one[:, :4], np.array([[250, 218, 403, 263]], float))[0, 0] > 0.9
 
 
 def test_solidity_rejects_a_ragged_clump():
@@ -95,3 +97,53 @@ def test_pipeline_selects_the_variant_and_scales_pixels():
     assert p["open_px"] == 10.5 and p["min_area_px"] == 1000 and p["min_exg"] == DEFAULTS["min_exg"]
     with pytest.raises(TypeError, match="unknown exg-improved parameter"):
         exg_improved_detector(opening=3)
+
+
+def test_gap_merge_leaves_two_plants_of_the_same_size_apart():
+    """Two equal squares 4 px apart at a diagonal are two plants; a leaf (a third of the
+    area) 4 px from a plant is part of it (GAP_MERGE_MAX_AREA_RATIO = 0.7)."""
+    two = np.array([[100, 100, 140, 140, 1600], [144, 144, 184, 184, 1600]], float)
+    assert len(merge_within_gap(two, 6, 640, 480)) == 2
+    assert len(merge_within_gap(two, 6, 640, 480, max_area_ratio=1.0)) == 1
+    leaf = np.array([[100, 100, 140, 140, 1600], [144, 110, 164, 130, 400]], float)
+    assert merge_within_gap(leaf, 6, 640, 480).tolist() == [[100, 100, 164, 140, 2000]]
+
+
+def test_default_sizes_follow_the_ground_scale():
+    """Defaults are given at 0.75 mm/px: on a camera of 3 mm/px every length is a quarter
+    and an area a sixteenth; values a pipeline sets itself stay pixels of its camera unless
+    it says which ground scale they are for (pixel_size_mm)."""
+    section = {"exg_improved": {"open_px": 13.0}}
+    p = params_from(section, 0.5, metres_per_px=0.003)
+    assert p["close_px"] == pytest.approx(DEFAULTS["close_px"] / 4)
+    assert p["merge_gap_px"] == pytest.approx(DEFAULTS["merge_gap_px"] / 4)
+    assert p["min_area_px"] == pytest.approx(DEFAULTS["min_area_px"] / 16)
+    assert p["open_px"] == pytest.approx(13.0 * 0.5)              # own value: scaled by the decode only
+    assert p["process_max_side_px"] == DEFAULTS["process_max_side_px"]
+    own = params_from({"exg_improved": {"open_px": 12.0, "pixel_size_mm": 1.5}}, 1.0, metres_per_px=0.003)
+    assert own["open_px"] == pytest.approx(6.0) and own["close_px"] == pytest.approx(DEFAULTS["close_px"] / 4)
+    assert params_from({}, 1.0, metres_per_px=0.00075) == params_from({}, 1.0)    # the reference scale
+    with pytest.raises(FieldevalError, match="pixel_size_mm must be a positive number"):
+        params_from({"exg_improved": {"pixel_size_mm": 0}}, 1.0, metres_per_px=0.003)
+
+
+def test_ground_scale_at_the_image_centre():
+    assert ground_metres_per_px(flat_ground(0.0035), 320, 240) == pytest.approx(0.0035)
+
+    def tilted(u, v):      # across: 2 mm/px; along: 8 mm/px -> geometric mean 4 mm/px
+        return np.asarray(u, float) * 0.002, np.asarray(v, float) * 0.008
+
+    assert ground_metres_per_px(tilted, 640, 480) == pytest.approx(0.004)
+
+
+def test_the_same_plant_on_two_cameras_gives_the_same_box():
+    """One rosette photographed at 0.75 mm/px (the reference) and, resampled, at 3 mm/px:
+    with the camera model the ground-scaled detector finds it in both, at the same place."""
+    img, truth = field_image(2)
+    fine = ground_scaled_detector({}, flat_ground(0.00075))(img)
+    coarse_img = cv2.resize(img, (160, 120), interpolation=cv2.INTER_AREA)
+    coarse = ground_scaled_detector({}, flat_ground(0.003))(coarse_img)
+    assert len(fine) == len(coarse) == 1
+    assert box_iou(coarse[:, :4] * 4, truth)[0, 0] > 0.85 and box_iou(fine[:, :4], truth)[0, 0] > 0.9
+    # the pixel defaults alone (no camera model) lose it on the coarse camera: 2500 px > the whole plant
+    assert len(exg_improved_detector(**params_from({}, 1.0))(coarse_img)) == 0

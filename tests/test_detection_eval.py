@@ -4,7 +4,6 @@ project's own matcher, NMS/letterbox geometry, YOLO label parsing and its errors
 from __future__ import annotations
 
 import math
-import warnings
 
 import cv2
 import numpy as np

@@ -110,12 +110,20 @@ def test_cli_train_and_eval_end_to_end(tmp_path, capsys):
     for k in ("precision", "recall", "f1", "map50", "map50_95", "fps"):
         assert k in res
     assert res["images"] == 12 and res["threads"] == 1 and res["input_size_px"] == 64
+    # the synthetic 128 x 96 images stand for 0.64 m x 0.48 m of ground (5 mm/px, discs of 10-20 cm):
+    # exg-otsu's 5 cm merge distance is 10 px, less than two disjoint discs' centres ever are apart
     assert run_cli("detector", "eval", "--detector", "exg-otsu", "--data", str(data), "--json",
-                   str(tmp_path / "c.json"), "--no-fps") == 0
+                   str(tmp_path / "c.json"), "--no-fps", "--mm-per-px", "5") == 0
     res = json.loads((tmp_path / "c.json").read_text())
     assert res["fps"] is None and res["recall"] > 0.9       # green discs on brown soil: ExG finds them
     out = capsys.readouterr().out
     assert "mAP@50" in out and "exg-otsu" in out
+    # at the ARAL photos' scale (0.75 mm/px, the default) 5 cm is 67 px: neighbouring discs merge
+    assert run_cli("detector", "eval", "--detector", "exg-otsu", "--data", str(data), "--json",
+                   str(tmp_path / "d.json"), "--no-fps") == 0
+    assert json.loads((tmp_path / "d.json").read_text())["recall"] < res["recall"]
+    with pytest.raises(FieldevalError, match="--mm-per-px must be a positive number"):
+        run_cli("detector", "eval", "--detector", "exg-otsu", "--data", str(data), "--mm-per-px", "0")
 
 
 def test_log_samples_carry_the_ground_truth_boxes(tmp_path):
@@ -159,3 +167,48 @@ def test_table5_rows_keep_timing_apart(tmp_path, tiny_model):
     assert all(r["fps"] > 0 for r in fps_rows[:-1]) and fps_rows[-1]["fps"] == 67.0
     again, _ = table5_rows([tmp_path / "log.mcap"], section, sizes_px=(64, 128), fps=False)
     assert again == rows
+
+
+def test_model_files_record_their_training_domain(tmp_path, tiny_model, capsys):
+    from fieldeval.detection.checkpoint import load_checkpoint
+    from fieldeval.detection.detectors import model_domain
+
+    assert load_checkpoint(tiny_model)[0]["domain"] == "real"          # images, not logs
+    header, _ = load_checkpoint(ROOT / "models" / "nasir2023_sim.pt")   # written before the field existed
+    assert "domain" not in header and model_domain(header) == "sim"     # trained on .mcap logs only
+    assert model_domain({"training": {"data": "photos/ sim.mcap"}}) is None
+    data = yolo_folder(tmp_path / "data", synthetic(6, 5))
+    assert run_cli("detector", "train", "--data", str(data), "--out", str(tmp_path / "s.pt"), "--epochs", "1",
+                   "--input-size", "64", "--batch-size", "4", "--threads", "1", "--quiet", "--domain", "sim") == 0
+    assert load_checkpoint(tmp_path / "s.pt")[0]["domain"] == "sim"
+    captured = capsys.readouterr()
+    assert "domain sim" in captured.out and "stopped: schedule complete, after 1 epochs in" in captured.out
+    assert "train: stopped after 1 epochs (schedule complete) in" in captured.err
+
+
+def test_a_sim_only_model_that_finds_nothing_on_green_frames_says_so(tmp_path):
+    """The domain test (detectors.DomainWatch): green discs on soil, which ExG's trust test
+    sees as vegetation; a sim-only model that finds nothing in them warns once, the same model
+    finding boxes, or a model trained on real photos, does not."""
+    from fieldeval.detection.detectors import SIM_CHECK_FRAMES, DomainWarning, has_vegetation, load_model
+    from fieldeval.detection.evaluate import evaluate_detector
+
+    samples = synthetic(SIM_CHECK_FRAMES + 5, 7)
+    assert all(has_vegetation(s.image_bgr) for s in samples)
+    soil = np.full((96, 128, 3), (50, 80, 120), np.uint8)
+    assert not has_vegetation(soil)
+    cfg = TrainConfig(input_size_px=64, epochs=1, batch_size=4, seed=0, threads=1, close_mosaic_epochs=0, **SMALL)
+    train(samples[:8], ["plant"], tmp_path / "sim.pt", cfg, val_samples=samples[8:10], progress=False,
+          log=lambda m: None, domain="sim")
+    blind = load_model(tmp_path / "sim.pt", confidence=1.01, threads=1)          # finds nothing
+    assert blind.domain == "sim"
+    with pytest.warns(DomainWarning, match=rf"sim\.pt was trained on simulated frames only and finds no plant in "
+                                           rf"{SIM_CHECK_FRAMES} of the {SIM_CHECK_FRAMES} frames"):
+        res = evaluate_detector(blind, samples, fps=False, where="discs")
+    assert res["domain"] == "sim" and res["domain_warning"].startswith("discs: model sim.pt")
+    seeing = load_model(tmp_path / "sim.pt", confidence=0.0, threads=1)         # boxes in every frame
+    assert evaluate_detector(seeing, samples, fps=False)["domain_warning"] is None
+    train(samples[:8], ["plant"], tmp_path / "real.pt", cfg, val_samples=samples[8:10], progress=False,
+          log=lambda m: None)
+    assert evaluate_detector(load_model(tmp_path / "real.pt", confidence=1.01, threads=1), samples,
+                             fps=False)["domain_warning"] is None

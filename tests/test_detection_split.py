@@ -4,17 +4,13 @@ present, that the feature matching groups views of one spot and separates spots.
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import cv2
 import numpy as np
-import pytest
 
 from fieldeval.detection.data import Sample
 from fieldeval.detection.scenes import group_folds, homography_inliers, scene_groups, split_by_group
 from fieldeval.detection.train import validation_split
 
-ARAL = Path(__file__).resolve().parent.parent.parent / "shared" / "data" / "aral-tobacco"
 
 
 def textured(seed: int, shift=(0, 0), size=(240, 320)) -> np.ndarray:
@@ -77,14 +73,13 @@ def test_log_frames_are_held_out_in_stretches():
     assert validation_split(samples, 0.2, seed=0)[1] == val
 
 
-@pytest.mark.skipif(not ARAL.is_dir(), reason=f"real ARAL tobacco photos not found at {ARAL}")
-def test_real_photos_group_by_spot():
+def test_real_photos_group_by_spot(aral_tobacco):
     """Spots checked by eye: 2501/2503/2505 one spot (shadow over grass), 2502 another
     (a large blue-green plant), 2686/2700 the yellow plant on grass."""
     from fieldeval.detection.data import read_image
 
     names = ["2501", "2503", "2505", "2502", "2686", "2700", "2524"]
-    s = [img_sample(read_image(ARAL / "images" / f"tobacco_{n}.jpg"), n) for n in names]
+    s = [img_sample(read_image(aral_tobacco / "images" / f"tobacco_{n}.jpg"), n) for n in names]
     g = scene_groups(s)
     assert g[0] == g[1] == g[2] and g[4] == g[5] and g[3] == g[6]
     assert len({g[0], g[3], g[4]}) == 3

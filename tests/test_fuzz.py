@@ -43,7 +43,7 @@ from hypothesis import strategies as st
 import hostile as h
 from fieldeval.config import load_pipeline
 from fieldeval.errors import FieldevalError
-from fieldeval.logs import roles
+from fieldeval.logs import ground_truth, images, roles, signals
 from fieldeval.logs.reader import open_log
 from logfactory import make_tiny_log, write_mcap, write_rosbag1, write_rosbag2
 
@@ -252,9 +252,9 @@ DB3_BASE = (_BAG2 / DB3_NAME).read_bytes()
 BAG2_YAML = (_BAG2 / "metadata.yaml").read_text()
 
 READERS = {
-    "wheels": roles.read_wheels, "pressure": roles.read_pressure, "pump": roles.read_pump,
-    "valves": roles.read_valves, "camera_info": roles.read_camera_info, "gt_plants": roles.read_gt_plants,
-    "gt_boxes": roles.read_gt_boxes, "gt_pose": roles.read_gt_pose, "gt_stains": roles.read_gt_stains,
+    "wheels": signals.read_wheels, "pressure": signals.read_pressure, "pump": signals.read_pump,
+    "valves": signals.read_valves, "camera_info": signals.read_camera_info, "gt_plants": ground_truth.read_gt_plants,
+    "gt_boxes": ground_truth.read_gt_boxes, "gt_pose": signals.read_gt_pose, "gt_stains": ground_truth.read_gt_stains,
 }
 
 
@@ -263,9 +263,9 @@ def read_everything(path: Path) -> None:
     with open_log(path) as log:
         log.topics()
         log.metadata()
-        log.damage
+        log.damage_report()
         steps = [lambda: [None for _ in log.messages()], lambda: roles.topic_stats(log),
-                 lambda: [None for _ in roles.iter_frames(log)] if roles.resolve_roles(log)["frames"] else None]
+                 lambda: [None for _ in images.iter_frames(log)] if roles.resolve_roles(log)["frames"] else None]
         present = roles.resolve_roles(log)
         steps += [(lambda r=r, t=t: READERS[r](log, t)) for r, t in present.items() if t and r in READERS]
         for step in steps:
@@ -495,7 +495,7 @@ def _finite_tables(role: str, table) -> None:
 def test_gt_parse_text(role_text):
     role, text = role_text
     check("gt _parse_gt", lambda: f"{role}: {text}", len(text),
-          lambda: _sane_gt(roles._parse_gt(text, role, "fuzz"), role))
+          lambda: _sane_gt(ground_truth.parse_gt(text, role, "fuzz"), role))
 
 
 @SETTINGS
@@ -504,7 +504,7 @@ def test_gt_validate_any_json(role, text):
     obj = json.loads(text, parse_constant=lambda c: None)
     if isinstance(obj, dict) and obj:
         obj.setdefault("schema", SCHEMA_IDS[role])
-    check("gt validate_gt", lambda: f"{role}: {text}", len(text), lambda: _sane_gt(roles.validate_gt(obj, role, "fuzz"), role))
+    check("gt validate_gt", lambda: f"{role}: {text}", len(text), lambda: _sane_gt(ground_truth.validate_gt(obj, role, "fuzz"), role))
 
 
 @SETTINGS
@@ -527,7 +527,7 @@ def test_gt_sidecar_file(role_text, suffix, data):
     path.write_bytes(raw)
 
     def target():
-        role_found, table = roles.read_gt_sidecar(path)
+        role_found, table = ground_truth.read_gt_sidecar(path)
         _finite_tables(role_found, table)
 
     try:

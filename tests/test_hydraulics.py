@@ -17,14 +17,14 @@ from fieldeval.hydraulics.control import (CascadeGains, CascadedController, Cont
 from fieldeval.hydraulics.identify import (NASIR_TABLE4, fit_fopdt, fit_step_response, identify_steady_state,
                                            nozzle_coefficients, steady_states)
 from fieldeval.hydraulics.indices import error_indices, lowpass, settle_time, snr_db, step_metrics
-from fieldeval.hydraulics.plant import (PA_PER_PSI, BoomParams, nozzle_flow_lpm, open_count, params_for_rig,
-                                        pump_flow_lpm, pump_free_flow_lpm, pwm_for_flow, valve_opening)
+from fieldeval.hydraulics.boom import (BoomParams, nozzle_flow_lpm, open_count, params_for_rig, pump_flow_lpm,
+                                       pump_free_flow_lpm, pwm_for_flow, valve_opening)
 from fieldeval.hydraulics.replay import (control_metrics, evaluate_pressure, nozzle_volumes_l, resimulate,
                                          sprayed_volume_l)
 from fieldeval.hydraulics.simulate import simulate
+from fieldeval.units import NS, PA_PER_PSI
 
 P20 = 20.0 * PA_PER_PSI
-NS = 1_000_000_000
 
 
 def valves_table(times_s, states):
@@ -310,18 +310,64 @@ def test_ultimate_gain_makes_the_simulated_loop_oscillate():
     assert amp[1.3][3] > 2.0 * amp[1.3][0]
 
 
-def test_inline_and_reference_controller_agree():
+def _plain_closed_loop(a, p, dt_s, cfg, nn, seed):
+    """A second, plain implementation of ``simulate``'s closed loop from rest (its module doc):
+    the pump curve by np.interp, the backward-Euler boom step by the quadratic formula, and a
+    hand-written Eq 10/11 controller with conditional-integration, freeze or back-calculation
+    anti-windup."""
+    n = len(a)
+    rng = np.random.default_rng(seed)
+    noise = rng.normal(0.0, 1.0, n) * p.sensor_noise_pa
+    phase = float(rng.uniform(0.0, 2 * math.pi))
+    k_eff = a @ np.asarray(p.nozzle_k_lpm_per_sqrt_pa)
+    g = cfg.gains
+    kp, kd, ki, ts = g.c_v_pwm_s_per_pa * g.c_p_per_s, g.c_v_pwm_s_per_pa, g.c_i_pwm_per_pa_s, 1 / cfg.rate_hz
+    per = round(1 / (cfg.rate_hz * dt_s))
+    ff = cfg.feedforward_pwm or (0.0,)
+    c_lpm = p.compliance_m3_per_pa * 60_000.0
+    a_p, a_s = 1 - math.exp(-dt_s / p.pump_tau_s), 1 - math.exp(-dt_s / p.sensor_tau_s)
+    a_f = 1 - math.exp(-2 * math.pi * cfg.filter_cutoff_hz * dt_s)
+    P = q = y = f = f_prev = integ = 0.0
+    u = cfg.pwm_min
+    pressure, pwm = np.zeros(n), np.zeros(n)
+    for i in range(n):
+        if i % per == 0:
+            e = cfg.p_ref_pa - f
+            v_out = ff[min(nn[i], len(ff) - 1)] * (cfg.feedforward_pwm is not None) + kp * e \
+                - kd * (f - f_prev) / ts + integ
+            f_prev = f
+            u = min(max(v_out, cfg.pwm_min), cfg.pwm_max)
+            lim = cfg.integral_error_limit_pa
+            di = ki * ts * (e if lim is None else min(max(e, -lim), lim))
+            saturated_further = (v_out > cfg.pwm_max and di > 0) or (v_out < cfg.pwm_min and di < 0)
+            if cfg.anti_windup == "back_calculation":
+                integ += di + (u - v_out) * ts / cfg.tracking_time_s
+            elif not ((cfg.anti_windup == "clamp" and saturated_further) or (cfg.anti_windup == "freeze" and v_out != u)):
+                integ += di
+        s_u = float(pump_free_flow_lpm(u, p))
+        q += a_p * (max(0.0, s_u - p.pump_droop_lpm_per_pa * P) - q)
+        h = dt_s / c_lpm
+        r = (-h * k_eff[i] + math.sqrt((h * k_eff[i]) ** 2 + 4 * (P + h * q))) / 2
+        P = r * r
+        y += a_s * (P - y)
+        phase += 2 * math.pi * p.ripple_hz_per_lpm * dt_s * q
+        f += a_f * (y + noise[i] + p.ripple_pa * math.sin(phase) - f)
+        pressure[i], pwm[i] = P, u
+    return pressure, pwm
+
+
+def test_simulate_agrees_with_a_plain_second_implementation():
     p = BoomParams()
-    t = np.arange(0, 3 * NS, 1_000_000, dtype=np.int64)
-    v = valves_table([0.0, 1.0, 2.0], [[True] * 5, [False, False, True, True, True], [True] * 5])
+    t = np.arange(0, 2 * NS, 1_000_000, dtype=np.int64)
+    v = valves_table([0.0, 0.7, 1.4], [[True] * 5, [False, False, True, True, True], [True] * 5])
     a, nn = valve_opening(t, v, p), open_count(t, v)
     for name, aw in (("cascaded", "clamp"), ("df_cascaded", "clamp"), ("cascaded", "back_calculation"),
                      ("df_cascaded", "freeze"), ("cascaded", "none")):
         cfg = make_controller(name, p, P20, anti_windup=aw)
-        fast = simulate(a, p, 0.001, controller=cfg, n_open=nn, seed=3)
-        ref = simulate(a, p, 0.001, controller=cfg, n_open=nn, seed=3, reference_controller=True)
-        assert np.max(np.abs(fast["pressure_pa"] - ref["pressure_pa"])) < 1e-6
-        assert np.max(np.abs(fast["pwm"] - ref["pwm"])) < 1e-9
+        got = simulate(a, p, 0.001, controller=cfg, n_open=nn, seed=3)
+        pressure, pwm = _plain_closed_loop(a, p, 0.001, cfg, nn, seed=3)
+        assert np.max(np.abs(got["pressure_pa"] - pressure)) < 1e-6, (name, aw)   # Pa; ~1e-10 seen
+        assert np.max(np.abs(got["pwm"] - pwm)) < 1e-9, (name, aw)
 
 
 def test_closed_loop_holds_the_reference_and_anti_windup_helps():

@@ -144,7 +144,7 @@ def test_cli_text_json_and_errors(gap_log, tmp_path, monkeypatch, capsys):
 
 
 def test_pipeline_topics_reads_the_shipped_pipelines():
-    from fieldeval.config import pipelines_dir
+    from fieldeval.resources import pipelines_dir
 
     shipped = pipelines_dir()
     topics = pipeline_topics(shipped / "nasir2023.toml")

@@ -24,20 +24,20 @@ from logfactory import (
 )
 
 from fieldeval.errors import FieldevalError
-from fieldeval.logs import LogDamageWarning, open_log, roles
+from fieldeval.logs import LogDamageWarning, cdr, ground_truth, images, open_log, roles, signals
 from fieldeval.logs.msgdefs import msgdef_text, typestore
 
 TABLE_ROLES = ["wheels", "pressure", "pump", "valves", "gt_pose", "gt_plants", "gt_boxes", "gt_stains"]
 
 
 def read_table(log, role):
-    return getattr(roles, f"read_{role}")(log)
+    return getattr(ground_truth if role.startswith("gt_") and role != "gt_pose" else signals, f"read_{role}")(log)
 
 
 def read_all(log):
     out = {role: read_table(log, role) for role in TABLE_ROLES}
-    out["frames"] = [(f.index, f.stamp_ns, f.log_time_ns, f.encoding, f.data) for f in roles.iter_frames(log)]
-    out["camera_info"] = roles.read_camera_info(log)
+    out["frames"] = [(f.index, f.stamp_ns, f.log_time_ns, f.encoding, f.data) for f in images.iter_frames(log)]
+    out["camera_info"] = signals.read_camera_info(log)
     return out
 
 
@@ -106,10 +106,10 @@ def test_all_formats_agree_with_each_other(logs):
 def test_known_values_by_hand(logs):
     """A few values written in logfactory, checked literally."""
     with open_log(logs["convert-ros1"][0]) as log:
-        p = roles.read_pressure(log)
-        w = roles.read_wheels(log)
-        v = roles.read_valves(log)
-        pump = roles.read_pump(log)
+        p = signals.read_pressure(log)
+        w = signals.read_wheels(log)
+        v = signals.read_valves(log)
+        pump = signals.read_pump(log)
     assert p["pressure_pa"].iloc[3] == 300000.0 + 3 * 125.0 - 0.75
     assert p["t_ns"].iloc[3] == T0_NS + 3_000_000 + 30_000_000 - 500_000
     assert w["right_rad"].iloc[10] == (3 * 10 + 1) * 2 * np.pi / 2048      # odd message: joints reversed
@@ -156,7 +156,7 @@ def test_raw_image_frames_come_back_as_bgr(encoding, tmp_path):
     tiny = make_tiny_log(6, image=encoding, roles=["frames"])
     for path in (write_mcap(tmp_path / "raw.mcap", tiny), write_rosbag1(tmp_path / "raw.bag", tiny)):
         with open_log(path) as log:
-            frames = list(roles.iter_frames(log))
+            frames = list(images.iter_frames(log))
         assert len(frames) == 6
         for f, (stamp, t, _, truth) in zip(frames, tiny.frames):
             assert (f.stamp_ns, f.log_time_ns, f.encoding) == (stamp, t, encoding)
@@ -178,11 +178,11 @@ def test_padded_rows_and_png(tmp_path):
         "encoding": "16UC1", "is_bigendian": 0, "step": 4, "data": bytes(4)}, T0_NS + 10**9 + 7))
     write_mcap(tmp_path / "p.mcap", tiny)
     with open_log(tmp_path / "p.mcap") as log:
-        png = list(roles.iter_frames(log))
-        raw = list(roles.iter_frames(log, "/cam/raw"))
+        png = list(images.iter_frames(log))
+        raw = list(images.iter_frames(log, "/cam/raw"))
         with pytest.raises(FieldevalError, match=rf"/cam/depth at log time {T0_NS + 10**9 + 7} .*"
                                                  r"unsupported Image encoding '16UC1'"):
-            list(roles.iter_frames(log, "/cam/depth"))
+            list(images.iter_frames(log, "/cam/depth"))
     assert [f.encoding for f in png] == ["png", "png"] and png[1].data == tiny.frames[1][3]
     assert raw[0].stamp_ns == 1_000_000_005 and not raw[0].data.flags.writeable
     np.testing.assert_array_equal(raw[0].data, img)
@@ -199,15 +199,15 @@ def test_fast_parsers_match_rosbags_decoding_both_endians():
     for le in (True, False):
         raw = ts2.serialize_cdr(to_rosbags(ts2, roles.COMPRESSED_IMAGE, comp), roles.COMPRESSED_IMAGE,
                                 little_endian=le)
-        assert roles.parse_compressed_image(raw, "cdr") == (1_700_000_123_999_999_999, comp["format"], comp["data"])
+        assert cdr.parse_compressed_image(raw, "cdr") == (1_700_000_123_999_999_999, comp["format"], comp["data"])
         raw = ts2.serialize_cdr(to_rosbags(ts2, roles.IMAGE, image), roles.IMAGE, little_endian=le)
-        stamp, h, w, enc, big, step, data = roles.parse_image(raw, "cdr")
+        stamp, h, w, enc, big, step, data = cdr.parse_image(raw, "cdr")
         assert (stamp, h, w, enc, big, step, bytes(data)) == (5_000_000_006, 2, 3, "mono8", 0, 3, image["data"])
     raw = ts1.serialize_ros1(to_rosbags(ts1, roles.COMPRESSED_IMAGE, comp), roles.COMPRESSED_IMAGE)
-    assert roles.parse_compressed_image(raw, "ros1") == (1_700_000_123_999_999_999, comp["format"], comp["data"])
+    assert cdr.parse_compressed_image(raw, "ros1") == (1_700_000_123_999_999_999, comp["format"], comp["data"])
     raw = ts1.serialize_ros1(to_rosbags(ts1, roles.IMAGE, image), roles.IMAGE)
-    assert roles.parse_image(raw, "ros1")[:6] == (5_000_000_006, 2, 3, "mono8", 0, 3)
-    assert roles.compressed_encoding("rgb8; jpeg compressed bgr8") == "jpeg"
+    assert cdr.parse_image(raw, "ros1")[:6] == (5_000_000_006, 2, 3, "mono8", 0, 3)
+    assert images.compressed_encoding("rgb8; jpeg compressed bgr8") == "jpeg"
 
 
 # --------------------------------------------------------------------------------------
@@ -255,7 +255,7 @@ def test_header_stamps_that_go_back_are_dropped_and_counted(tmp_path):
                     T0_NS + 10**9 + k)
     checks: dict = {}
     with open_log(tmp_path / "s.mcap") as log:
-        p = roles.read_pressure(log, checks=checks)
+        p = signals.read_pressure(log, checks=checks)
     assert p["t_ns"].tolist() == [T0_NS + ms * 1_000_000 for ms in (5, 9)]
     assert p["pressure_pa"].tolist() == [0.0, 3.0]
     assert checks == {"/boom/pressure": {"stamp_went_back": 3}}
@@ -297,7 +297,7 @@ def test_flipped_byte_in_a_chunk_is_skipped_with_exact_count(damaged_src, tmp_pa
         warnings.simplefilter("always")
         with open_log(bad, salvage=True) as log:
             n = sum(1 for _ in log.raw_messages())
-            press = roles.read_pressure(log)
+            press = signals.read_pressure(log)
             damage = log.damage
             report = log.damage_report()
     msgs = [str(w.message) for w in caught if issubclass(w.category, LogDamageWarning)]
@@ -342,7 +342,7 @@ def test_truncated_file_keeps_every_complete_chunk(damaged_src, tmp_path, fracti
     with log:
         times = [t for _, t, _ in log.raw_messages()]
         assert sum(i.message_count for i in log.topics().values()) == len(times)
-        frames = [(f.stamp_ns, f.data) for f in roles.iter_frames(log)] if "/camera/image/compressed" in log.topics() else []
+        frames = [(f.stamp_ns, f.data) for f in images.iter_frames(log)] if "/camera/image/compressed" in log.topics() else []
     assert sorted(times) == sorted(ref) and times == sorted(times) and len(times) > 0
     assert frames == [(s, d) for s, _, _, d in tiny.frames[:len(frames)]]
     with pytest.raises(FieldevalError, match="damaged log: the file ends inside"):
@@ -392,7 +392,7 @@ def test_undecodable_message_names_topic_and_time(tmp_path):
         w.finish()
     with open_log(path) as log:
         with pytest.raises(FieldevalError, match=rf"/boom/pressure at log time {T0_NS + 42} .*FluidPressure"):
-            roles.read_pressure(log)
+            signals.read_pressure(log)
 
 
 # --------------------------------------------------------------------------------------
@@ -423,7 +423,7 @@ def test_missing_role_topic_lists_the_topics(tmp_path):
             "(pipeline [topics].frames); topics in the log: /boom/pressure "
             "(sensor_msgs/msg/FluidPressure), /pump/command (std_msgs/msg/Float32)")
         with pytest.raises(FieldevalError, match="no topic '/camera/image/compressed'"):
-            next(roles.iter_frames(log))
+            next(images.iter_frames(log))
         assert roles.resolve_roles(log)["frames"] is None
 
 
@@ -433,7 +433,7 @@ def test_wrong_type_on_a_role_topic(tmp_path):
     with open_log(tiny.path) as log:
         with pytest.raises(FieldevalError, match=r"topic '/boom/pressure2' for role 'pressure'.*carries "
                                                  r"std_msgs/msg/Float32; role 'pressure' reads sensor_msgs/msg/FluidPressure"):
-            roles.read_pressure(log, "/boom/pressure2")
+            signals.read_pressure(log, "/boom/pressure2")
 
 
 def _string_log(path, topic, payloads):
@@ -477,10 +477,10 @@ def test_wheel_joint_missing_and_valve_count_changes(tmp_path):
     write_mcap(tmp_path / "v.mcap", tiny)
     with open_log(tmp_path / "v.mcap") as log:
         with pytest.raises(FieldevalError, match=rf"at log time {t_bad} .*2 valve states, earlier messages had 4"):
-            roles.read_valves(log)
+            signals.read_valves(log)
         with pytest.raises(FieldevalError, match="no joint 'rear_left'; joints in the message: "
                                                  "wheel_left_joint, wheel_right_joint, caster_joint"):
-            roles.read_wheels(log, joints=["rear_left", "wheel_right_joint"])
+            signals.read_wheels(log, joints=["rear_left", "wheel_right_joint"])
 
 
 def test_empty_camera_info_and_empty_tables(tmp_path):
@@ -496,10 +496,10 @@ def test_empty_camera_info_and_empty_tables(tmp_path):
         w.finish()
     with open_log(path) as log:
         assert log.topics()["/boom/pressure"].message_count == 0 and log.start_ns is None
-        p = roles.read_pressure(log)
+        p = signals.read_pressure(log)
         assert len(p) == 0 and p.dtypes.to_dict() == {"t_ns": np.int64, "pressure_pa": np.float64}
         with pytest.raises(FieldevalError, match="has no messages"):
-            roles.read_camera_info(log)
+            signals.read_camera_info(log)
 
 
 # --------------------------------------------------------------------------------------
@@ -516,27 +516,27 @@ def test_sidecar_ground_truth_reads_like_the_topics(tmp_path, tiny):
     (tmp_path / "boxes.jsonl").write_text("\n".join(m["data"] for m in events["/ground_truth/boxes"]) + "\n")
     for name, role in [("plants.json", "gt_plants"), ("stains.json", "gt_stains"),
                        ("boxes.json", "gt_boxes"), ("boxes.jsonl", "gt_boxes")]:
-        got_role, table = roles.read_gt_sidecar(tmp_path / name)
+        got_role, table = ground_truth.read_gt_sidecar(tmp_path / name)
         assert got_role == role
         pd.testing.assert_frame_equal(table, tiny.tables[role], check_exact=True)
     (tmp_path / "mixed.json").write_text("[" + events["/ground_truth/plants"][0]["data"] + ","
                                          + events["/ground_truth/stains"][0]["data"] + "]")
     with pytest.raises(FieldevalError, match="mixes gt_plants, gt_stains"):
-        roles.read_gt_sidecar(tmp_path / "mixed.json")
+        ground_truth.read_gt_sidecar(tmp_path / "mixed.json")
     (tmp_path / "bad.jsonl").write_text(events["/ground_truth/boxes"][0]["data"] + "\n{oops\n")
     with pytest.raises(FieldevalError, match=r"bad\.jsonl line 2: ground truth is not JSON"):
-        roles.read_gt_sidecar(tmp_path / "bad.jsonl")
+        ground_truth.read_gt_sidecar(tmp_path / "bad.jsonl")
     (tmp_path / "other.json").write_text('{"schema": "something/else"}')
     with pytest.raises(FieldevalError, match=r"at \$\.schema: 'something/else' is not one of"):
-        roles.read_gt_sidecar(tmp_path / "other.json")
+        ground_truth.read_gt_sidecar(tmp_path / "other.json")
 
 
 def test_schemas_are_valid_draft_2020_12():
     from jsonschema import Draft202012Validator
 
-    from fieldeval.logs.msgdefs import schemas_dir
+    from fieldeval.resources import schemas_dir
 
-    for role, (ident, name) in roles.GT_SCHEMAS.items():
+    for role, (ident, name) in ground_truth.GT_SCHEMAS.items():
         schema = json.loads((schemas_dir() / name).read_text())
         Draft202012Validator.check_schema(schema)
         assert schema["$schema"] == "https://json-schema.org/draft/2020-12/schema" and schema["$id"]
@@ -550,7 +550,7 @@ def test_ros1_header_seq_does_not_leak(logs):
     with open_log(logs["rosbags-ros1"][0]) as log:
         topic, _, msg = next(log.messages(["/valves/command"]))
         assert hasattr(msg.header, "seq")
-        assert list(roles.read_valves(log).columns)[:2] == ["t_ns", "log_time_ns"]
+        assert list(signals.read_valves(log).columns)[:2] == ["t_ns", "log_time_ns"]
         raw = next(log.raw_messages(["/boom/pressure"]))[2]
         assert struct.unpack_from("<I", raw, 0)[0] >= 0 and log.topics()[topic].serialization == "ros1"
 
@@ -572,7 +572,7 @@ def test_idl_schema_falls_back_to_rosbags_definitions(tmp_path):
         w.add_message(cid, log_time=T0_NS, data=bytes(data), publish_time=T0_NS)
         w.finish()
     with open_log(path) as log:
-        p = roles.read_pressure(log)
+        p = signals.read_pressure(log)
     assert p["t_ns"].tolist() == [T0_NS + 3_000_000_004] and p["pressure_pa"].tolist() == [2.5e5]
 
 
@@ -588,7 +588,7 @@ def _read_everything(path):
                 if roles.resolve_roles(log)[role]:
                     read_table(log, role)
             if roles.resolve_roles(log)["frames"]:
-                list(roles.iter_frames(log))
+                list(images.iter_frames(log))
             roles.topic_stats(log)
 
 

@@ -24,12 +24,11 @@ import pandas as pd
 import pytest
 
 import realfield
-from fieldeval.detection.classical import DEFAULTS as EXG_IMPROVED_DEFAULTS
+from conftest import aral_tobacco_present, skip_reason
 from fieldeval.run import run_log
 
-if not realfield.tobacco_photos_available():
-    pytest.skip(f"real tobacco photos not found under {realfield.tobacco_dir()} "
-                "(set FIELDEVAL_SHARED_DATA to the folder holding aral-tobacco/)", allow_module_level=True)
+if not aral_tobacco_present():
+    pytest.skip(skip_reason(), allow_module_level=True)
 
 NS = 1_000_000_000
 IOU = 0.5
@@ -38,13 +37,9 @@ IOU = 0.5
 def weedy_field_pipeline() -> str:
     """The shipped zhou2021 pipeline with the classical detector for weedy fields
     (``exg-improved``): the tobacco photos are full of grass, which plain ExG (Zhou Eq 1-3,
-    made for weed-free rows) takes for plants (F1 0.03 on this log). Its defaults are given
-    for the 640 x 480 photos; the log's frames are 320 x 240, so pixel sizes are halved."""
-    ex = {k: float(v) / (4 if k == "min_area_px" else 2) if k.endswith("_px") and k != "process_max_side_px"
-          else float(v) for k, v in EXG_IMPROVED_DEFAULTS.items()}
-    ex["process_max_side_px"] = 320.0
-    text = realfield.PIPELINE_FILE.read_text().replace('detector = "exg-otsu"', 'detector = "exg-improved"')
-    return text + "\n[detect.exg_improved]\n" + "".join(f"{k} = {v!r}\n" for k, v in ex.items())
+    made for weed-free rows) takes for plants (F1 0.03 on this log). Its built-in sizes are
+    ground sizes, scaled through the log's camera model (1.5 mm/px here)."""
+    return realfield.PIPELINE_FILE.read_text().replace('detector = "exg-otsu"', 'detector = "exg-improved"')
 
 
 @pytest.fixture(scope="module")

@@ -22,9 +22,10 @@ import pytest
 
 from fieldeval.config import load_pipeline
 from fieldeval.errors import FieldevalError
-from fieldeval.logs import roles
+from fieldeval.logs import images
 from fieldeval.logs.reader import open_log
-from fieldeval.logs.roles import DEFAULT_TOPICS, increasing_run
+from fieldeval.logs.roles import DEFAULT_TOPICS
+from fieldeval.logs.signals import increasing_run
 from fieldeval.logs.writer import header
 from fieldeval.stages.read import read
 from logfactory import Event, make_tiny_log, write_mcap
@@ -286,10 +287,10 @@ def test_swapped_frame_stamps(tmp_path):
     out = _read(tiny, tmp_path / "f.mcap")
     assert out["signal_checks"] == {FRAMES: {"stamp_went_back": 1}}
     with open_log(tmp_path / "f.mcap") as log:
-        assert roles.frame_stamp_problems(log) == {6: "stamp_went_back"}
-        frames = list(roles.iter_frames(log, check_stamps=True))
+        assert images.frame_stamp_problems(log) == {6: "stamp_went_back"}
+        frames = list(images.iter_frames(log, check_stamps=True))
         assert [f.index for f in frames if f.stamp_problem] == [6]
-        assert all(f.stamp_problem is None for f in roles.iter_frames(log))   # off by default
+        assert all(f.stamp_problem is None for f in images.iter_frames(log))   # off by default
 
 
 def test_sample_logs_drop_nothing():
@@ -418,7 +419,7 @@ def test_hostile_e1_gives_the_metrics_of_e1(e1_pair):
 def test_replay_grids_are_bounded_whatever_the_stamps():
     """A stamp a year ahead that reaches the hydraulics directly (not through the readers)
     is one line, not an allocation of gigabytes."""
-    from fieldeval.hydraulics import plant, replay
+    from fieldeval.hydraulics import boom, replay
 
     t0 = 1_700_000_000 * NS
     pressure = pd.DataFrame({"t_ns": np.r_[t0 + np.arange(20) * 1_000_000, t0 + YEAR_NS],
@@ -426,7 +427,7 @@ def test_replay_grids_are_bounded_whatever_the_stamps():
     with pytest.raises(FieldevalError, match="more than the 10000000 a replay grid may have"):
         replay.evaluate_pressure(pressure, None, 3.0e5)
     valves = pd.DataFrame({"t_ns": [t0, t0 + YEAR_NS], "open_0": [True, False]})
-    params = plant.params_for_rig(1, 0.8, 3.0e5)
+    params = boom.params_for_rig(1, 0.8, 3.0e5)
     with pytest.raises(FieldevalError, match=r"resimulate: 3.1536e\+07 s at steps of 0.001 s"):
         replay.resimulate(valves, "cascaded", 3.0e5, params)
     with pytest.raises(FieldevalError, match="dt_s must be a positive number"):

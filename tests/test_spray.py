@@ -14,7 +14,7 @@ from scipy.optimize import brentq
 from scipy.spatial import cKDTree
 
 from fieldeval.errors import FieldevalError
-from fieldeval.spray import droplets, dynamics, flight, hits, metrics, plant, stage, sweep
+from fieldeval.spray import canopy, droplets, dynamics, event_deposition, flight, hits, metrics, sweep
 from fieldeval.spray.cli import add_subcommands
 
 G = dynamics.G_M_S2
@@ -223,8 +223,8 @@ def test_emit_adds_the_nozzle_velocity():
 
 def test_point_cloud_formats_round_trip(tmp_path):
     pts = np.random.default_rng(0).normal(size=(7, 3))
-    plant.write_ply(tmp_path / "a.ply", pts)
-    plant.write_ply(tmp_path / "b.ply", pts, binary=False)
+    canopy.write_ply(tmp_path / "a.ply", pts)
+    canopy.write_ply(tmp_path / "b.ply", pts, binary=False)
     # big-endian float32 PLY with an extra property and a preceding element, written by hand
     head = (
         "ply\nformat binary_big_endian 1.0\nelement camera 1\nproperty float f\n"
@@ -239,9 +239,9 @@ def test_point_cloud_formats_round_trip(tmp_path):
     )
     np.save(tmp_path / "f.npy", pts)
     for name in ("a.ply", "b.ply", "d.xyz", "e.csv", "f.npy"):
-        np.testing.assert_allclose(plant.load_point_cloud(tmp_path / name), pts, rtol=0, atol=1e-15)
-    np.testing.assert_allclose(plant.load_point_cloud(tmp_path / "c.ply"), pts, rtol=1e-6)
-    np.testing.assert_allclose(plant.load_point_cloud(tmp_path / "f.npy", scale=0.001), pts * 0.001)
+        np.testing.assert_allclose(canopy.load_point_cloud(tmp_path / name), pts, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(canopy.load_point_cloud(tmp_path / "c.ply"), pts, rtol=1e-6)
+    np.testing.assert_allclose(canopy.load_point_cloud(tmp_path / "f.npy", scale=0.001), pts * 0.001)
 
 
 def test_point_cloud_errors_name_the_file(tmp_path):
@@ -256,14 +256,14 @@ def test_point_cloud_errors_name_the_file(tmp_path):
     for name, pattern in [("bad.xyz", "cannot read"), ("bad.ply", "x, y, z"), ("cut.ply", "truncated"),
                           ("x.obj", "unknown point-cloud type"), ("missing.npy", "not found")]:  # fmt: skip
         with pytest.raises(FieldevalError, match=pattern) as exc:
-            plant.load_point_cloud(tmp_path / name)
+            canopy.load_point_cloud(tmp_path / name)
         assert name in str(exc.value)
 
 
 def test_poisson_downsampling_keeps_the_minimum_distance_and_covers_the_cloud():
-    dense = plant.procedural_cabbage(0)
+    dense = canopy.procedural_cabbage(0)
     assert dense.shape == (45_235, 3) and dense[:, 2].min() >= 0.0
-    sparse = plant.downsample(dense, 0.002)
+    sparse = canopy.downsample(dense, 0.002)
     nn, _ = cKDTree(sparse).query(sparse, k=2)
     assert nn[:, 1].min() >= 0.002  # no two kept points closer than d_s
     cover, _ = cKDTree(sparse).query(dense)
@@ -276,20 +276,20 @@ def test_poisson_downsampling_keeps_the_minimum_distance_and_covers_the_cloud():
 
 def test_voxel_downsampling_keeps_one_point_per_cube():
     pts = np.random.default_rng(1).random((5000, 3)) * 0.02
-    out = plant.downsample(pts, 0.005, method="voxel")
+    out = canopy.downsample(pts, 0.005, method="voxel")
     keys = np.floor((out - pts.min(axis=0)) / 0.005).astype(int)
     assert len(out) == len(np.unique(keys, axis=0)) == 64
 
 
 def test_morton_order_of_a_cube():
     g = np.array([[x, y, z] for z in (0, 1) for y in (0, 1) for x in (0, 1)], dtype=float)[::-1]
-    order = plant.morton_order(g, 1.0)
+    order = canopy.morton_order(g, 1.0)
     # Z-order interleaves x (bit 0), y (bit 1), z (bit 2)
     np.testing.assert_array_equal(g[order], [[x, y, z] for z in (0, 1) for y in (0, 1) for x in (0, 1)])
 
 
 def test_scale_to_extent_maps_the_bounding_box():
-    out = plant.scale_to_extent(plant.procedural_cabbage(1, n_points=3000), -0.1, 0.12, 1.4, 1.63)
+    out = canopy.scale_to_extent(canopy.procedural_cabbage(1, n_points=3000), -0.1, 0.12, 1.4, 1.63)
     np.testing.assert_allclose(out.min(axis=0)[:2], [-0.1, 1.4])
     np.testing.assert_allclose(out.max(axis=0)[:2], [0.12, 1.63])
     assert out[:, 2].min() == pytest.approx(0.0, abs=1e-15)
@@ -319,7 +319,7 @@ def _brute_force_hits(points, a, b, r, criterion):
 
 @pytest.mark.parametrize("criterion", ["capsule", "ellipsoid"])
 def test_kd_tree_hit_test_equals_brute_force(criterion):
-    cloud = plant.default_cabbage()
+    cloud = canopy.default_cabbage()
     index = hits.build_index(cloud, spacing_m=0.002)
     rng = np.random.default_rng(7)
     a = np.r_[rng.uniform(cloud.min(0) - 0.01, cloud.max(0) + 0.01, size=(300, 3)),
@@ -364,7 +364,7 @@ def test_deposition_rate_is_zero_without_a_plant():
     rng = np.random.default_rng(0)
     lnd = sweep.simulate_pass(None, 0.2, 50, rng)
     assert np.all(lnd.fate == flight.GROUND) and metrics.deposition_rate(lnd.mass_kg, lnd.on_plant) == 0.0
-    far = hits.build_index(plant.default_cabbage() + [5.0, 0.0, 0.0], spacing_m=0.002)
+    far = hits.build_index(canopy.default_cabbage() + [5.0, 0.0, 0.0], spacing_m=0.002)
     lnd = sweep.simulate_pass(far, 0.2, 50, rng)
     assert metrics.deposition_rate(lnd.mass_kg, lnd.on_plant) == 0.0
     np.testing.assert_allclose(lnd.position_m[:, 2], 0.0)
@@ -457,6 +457,21 @@ def test_sweep_rejects_bad_input():
         sweep.run_sweep([0.2], [10], 0)
 
 
+def test_sweep_spec_matches_the_keyword_form_and_is_frozen():
+    import dataclasses
+
+    spec = sweep.SweepSpec(heights_m=(0.3, 0.1), droplet_counts=(10,), repeats=2, seed=4, speed_m_s=0.5)
+    assert json.dumps(sweep.run(spec)) == json.dumps(sweep.run_sweep([0.3, 0.1], [10], 2, speed_m_s=0.5, seed=4))
+    params = spec.parameters("cloud.ply")
+    assert params == sweep.sweep_parameters([0.3, 0.1], [10], 2, 0.5, 0.15, 0.01, 4, plant="cloud.ply")
+    assert params["heights_m"] == [0.3, 0.1] and params["steps"] == 15          # 0.15 s / 0.01 s
+    np.testing.assert_allclose(spec.nozzles_m(0.3)[[0, -1], 1], [0.5 * (0.005 - 0.075), 0.5 * (0.145 - 0.075)])
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        spec.seed = 5  # type: ignore[misc]
+    with pytest.raises(FieldevalError, match="nozzle speed"):
+        sweep.run(dataclasses.replace(spec, speed_m_s=-1.0))
+
+
 def _plants():
     return pd.DataFrame({"plant_id": [0, 1], "x_min_m": [-0.11, 0.15], "x_max_m": [0.12, 0.33],
                          "y_min_m": [1.40, 2.00], "y_max_m": [1.63, 2.18]})  # fmt: skip
@@ -469,7 +484,7 @@ def test_stage_deposition_per_event():
         "y_start_m": [1.38, 1.98, 3.50, 2.5], "y_end_m": [1.65, 2.20, 3.60, 2.55],
     })  # fmt: skip
     kw = dict(nozzle_height_m=0.3, speed_m_s=1.0, droplets_per_step=20, seed=1)
-    res = stage.deposition_for_events(events, _plants(), **kw)
+    res = event_deposition.deposition_for_events(events, _plants(), **kw)
     assert res["n_events"] == 4 and len(res["per_event"]) == 4
     ev = res["per_event"]
     assert [e["steps"] for e in ev] == [25, 20, 10, 5]
@@ -479,7 +494,7 @@ def test_stage_deposition_per_event():
     assert res["mean_deposition_rate"] == pytest.approx(np.mean([e["deposition_rate"] for e in ev]))
     assert res["mean_cv"] == pytest.approx(np.mean([ev[0]["cv"], ev[1]["cv"]]))
     # seeded per event: the same event alone gives the same answer
-    alone = stage.deposition_for_events(events.iloc[[1]], _plants(), **kw)
+    alone = event_deposition.deposition_for_events(events.iloc[[1]], _plants(), **kw)
     assert alone["per_event"][0] == ev[1]
     json.dumps(res)  # JSON-ready
 
@@ -497,12 +512,12 @@ def test_stage_rejects_bad_tables():
         }
     )
     with pytest.raises(FieldevalError, match="plant_id 7 not in the plants table"):
-        stage.deposition_for_events(ev, _plants(), **kw)
+        event_deposition.deposition_for_events(ev, _plants(), **kw)
     with pytest.raises(FieldevalError, match="lacks column"):
-        stage.deposition_for_events(ev.drop(columns="y_end_m"), _plants(), **kw)
+        event_deposition.deposition_for_events(ev.drop(columns="y_end_m"), _plants(), **kw)
     with pytest.raises(FieldevalError, match="nozzle height"):
-        stage.deposition_for_events(ev, _plants(), **{**kw, "nozzle_height_m": -0.2})
-    empty = stage.deposition_for_events(ev.iloc[:0], _plants(), **kw)
+        event_deposition.deposition_for_events(ev, _plants(), **{**kw, "nozzle_height_m": -0.2})
+    empty = event_deposition.deposition_for_events(ev.iloc[:0], _plants(), **kw)
     assert empty == {"n_events": 0, "mean_deposition_rate": None, "mean_cv": None, "per_event": []}
 
 
@@ -547,7 +562,7 @@ def test_cli_stain_pattern_and_plant_file(tmp_path):
 
     bw, _, _ = droplets.synthetic_stain_image((150, 150), 40, (2, 5), seed=0)
     cv2.imwrite(str(tmp_path / "wsp.png"), np.where(bw > 0, 40, 230).astype(np.uint8))  # dark stains
-    np.save(tmp_path / "plant.npy", plant.procedural_cabbage(2, n_points=20_000) * 1000.0)  # in mm
+    np.save(tmp_path / "plant.npy", canopy.procedural_cabbage(2, n_points=20_000) * 1000.0)  # in mm
     out = tmp_path / "s.json"
     argv = ["spray", "simulate", "--heights", "0.2", "--droplets", "20", "--repeats", "1", "--pattern", "stain",
             "--stain-image", str(tmp_path / "wsp.png"), "--plant", str(tmp_path / "plant.npy"), "--plant-scale", "0.001", "--json", str(out)]  # fmt: skip

@@ -227,6 +227,6 @@ def test_cli_simulate_bench_then_fit(tmp_path, capsys):
                  "--rate-hz", "1000"]) == 0
     assert main(["valve", "fit", str(log)]) == 0
     text = capsys.readouterr().out
-    assert "15 trials" in text and "optimum inside the tested box" in text
+    assert "15 trials" in text and "smallest Y over the tested box" in text
     m = float(text.split("  Y = ")[1].split(" ms")[0])
     assert math.isfinite(m) and abs(m - 71.8) < 2.5

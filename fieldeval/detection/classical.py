@@ -15,10 +15,18 @@ Steps, on the image reduced to at most ``process_max_side_px``:
    resolution) <= ``max_texture`` (grass mats are busy, leaf blades smooth).
 6. Boxes closer than ``merge_distance_px`` (centres, Eq 3) are merged; boxes whose edges
    come within ``merge_gap_px`` of each other are merged too (the leaves of one plant that
-   the closing left apart), except boxes touching the image border: those are plants cut
-   by the border, neighbours of the one in view rather than parts of it.
+   the closing left apart), except boxes touching the image border (plants cut by the
+   border, neighbours of the one in view rather than parts of it) and pairs of about the
+   same area (two plants, :data:`GAP_MERGE_MAX_AREA_RATIO`).
 Score = blob area over the processed image area, so that bigger plants rank first (AP).
-Pixel parameters are at full resolution and scaled with the image.
+
+Pixel parameters are at full resolution and scaled with the image. The built-in
+:data:`DEFAULTS` are sizes on the ground expressed in pixels of :data:`REFERENCE_PIXEL_MM`
+(the ARAL photos): given the camera model (``to_ground``), they are converted to the pixels
+of the camera at hand (:func:`params_from`), so a leaf-wide opening stays a leaf wide on a
+camera that sees 3.5 mm per pixel. Values a pipeline sets itself in ``[detect.exg_improved]``
+are pixels of its own camera's full resolution, unless it also sets ``pixel_size_mm`` (the
+ground size of a pixel those values are meant for): then they are converted the same way.
 """
 
 from __future__ import annotations
@@ -26,6 +34,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from ..errors import FieldevalError
 from ..stages.detect import excess_green, merge_by_centre_distance
 
 #: Defaults chosen by F1 on all 195 ARAL tobacco photos (640 x 480, plants of 100-400 px;
@@ -54,6 +63,14 @@ INDEX_NAMES = {0: "exg", 1: "exg-chromatic", 2: "lab-a"}
 
 KEYS = tuple(DEFAULTS)
 
+#: Ground size of a pixel (mm) for which the px values of :data:`DEFAULTS` are given: the
+#: ARAL tobacco photos (640 x 480 over 0.48 m).
+REFERENCE_PIXEL_MM = 0.75
+
+#: Parameters that are lengths in pixels (areas: ``min_area_px``); ``process_max_side_px`` is
+#: a processing resolution, not a size on the ground.
+_LENGTH_KEYS = tuple(k for k in KEYS if k.endswith("_px") and k not in ("min_area_px", "process_max_side_px"))
+
 
 def _disc(d_px: float) -> np.ndarray | None:
     d = int(round(d_px))
@@ -75,21 +92,38 @@ def _index(img: np.ndarray, kind: int) -> np.ndarray:
     raise ValueError(f"exg-improved: index must be 0, 1 or 2 ({INDEX_NAMES}), got {kind}")
 
 
-def merge_within_gap(boxes: np.ndarray, gap_px: float, width_px: int, height_px: int) -> np.ndarray:
+#: The gap merge joins a piece to a larger blob (a leaf the closing left apart from its
+#: plant), never two blobs of about the same area: the smaller one above this share of the
+#: larger is a neighbouring plant (sample logs E2, E3: squares of equal size at a diagonal,
+#: a few mm apart). Measured (F1, ground-scaled defaults): photos 0.934 (0.936 without the
+#: test), E2 0.998 / E3 0.968 (0.949 / 0.882 without); 0.75 and 0.8 gave E2 0.982 / 0.975.
+GAP_MERGE_MAX_AREA_RATIO = 0.7
+
+
+def merge_within_gap(boxes: np.ndarray, gap_px: float, width_px: int, height_px: int, *,
+                     max_area_ratio: float = GAP_MERGE_MAX_AREA_RATIO) -> np.ndarray:
     """Merge boxes ``(n, 5)`` (edges + area) whose edges are within ``gap_px`` of each other,
-    until stable; boxes touching the image border are left as they are. Areas add up."""
+    until stable; boxes touching the image border are left as they are, and so are pairs
+    whose smaller area exceeds ``max_area_ratio`` of the larger (two plants, not a plant and
+    a leaf of it; 1 = no such test). Areas add up."""
     b = [list(r) for r in np.asarray(boxes, float)]
 
     def inner(r: list) -> bool:
         return r[0] > 0 and r[1] > 0 and r[2] < width_px and r[3] < height_px
+
+    def near(p: list, q: list) -> bool:
+        return (p[0] - gap_px <= q[2] and q[0] - gap_px <= p[2] and p[1] - gap_px <= q[3]
+                and q[1] - gap_px <= p[3])
+
+    def piece(p: list, q: list) -> bool:
+        return min(p[4], q[4]) <= max_area_ratio * max(p[4], q[4])
 
     merged = True
     while merged:
         merged = False
         for i, j in ((i, j) for i in range(len(b)) for j in range(i + 1, len(b))):
             p, q = b[i], b[j]
-            if (inner(p) and inner(q) and p[0] - gap_px <= q[2] and q[0] - gap_px <= p[2]
-                    and p[1] - gap_px <= q[3] and q[1] - gap_px <= p[3]):
+            if inner(p) and inner(q) and near(p, q) and piece(p, q):
                 b[i] = [min(p[0], q[0]), min(p[1], q[1]), max(p[2], q[2]), max(p[3], q[3]), p[4] + q[4]]
                 del b[j]
                 merged = True
@@ -169,14 +203,61 @@ def exg_improved_detector(**params: float):
     return detect
 
 
-def params_from(section: dict, scale: float = 1.0) -> dict[str, float]:
+def params_from(section: dict, scale: float = 1.0, metres_per_px: float | None = None) -> dict[str, float]:
     """The improved-variant parameters from a pipeline ``[detect]`` section (its table
-    ``[detect.exg_improved]``; missing keys take :data:`DEFAULTS`), pixel sizes times ``scale``."""
-    given = section.get("exg_improved") or {}
+    ``[detect.exg_improved]``; missing keys take :data:`DEFAULTS`) for an image of
+    ``scale`` times the camera's full resolution.
+
+    Without ``metres_per_px`` every pixel size is multiplied by ``scale`` (areas by its
+    square). With it (the ground size of one pixel of that image, from the camera model),
+    the defaults' pixel sizes, and the section's own when it sets ``pixel_size_mm``, are
+    multiplied instead by ``reference / metres_per_px`` (reference :data:`REFERENCE_PIXEL_MM`
+    or ``pixel_size_mm``): the same size on the ground."""
+    given = dict(section.get("exg_improved") or {})
+    own_mm = given.pop("pixel_size_mm", None)
+    if own_mm is not None and not (isinstance(own_mm, (int, float)) and own_mm > 0):
+        raise FieldevalError(f"[detect.exg_improved].pixel_size_mm must be a positive number, got {own_mm!r}")
+    if metres_per_px is not None and not (np.isfinite(metres_per_px) and metres_per_px > 0):
+        raise FieldevalError(f"exg-improved: ground size of a pixel must be positive, got {metres_per_px!r} m")
+
+    def factor(key: str) -> float:
+        if metres_per_px is None or (key in given and own_mm is None):
+            return scale
+        ref_mm = own_mm if key in given else REFERENCE_PIXEL_MM
+        return float(f"{ref_mm / 1000.0 / metres_per_px:.6g}")   # 6 digits: no float noise in the sizes
+
     out = {}
     for k in KEYS:
-        v = given.get(k, DEFAULTS[k])
-        if k.endswith("_px") and k != "process_max_side_px":
-            v = float(v) * (scale * scale if k == "min_area_px" else scale)
-        out[k] = float(v)
+        v = float(given.get(k, DEFAULTS[k]))
+        if k in _LENGTH_KEYS:
+            v *= factor(k)
+        elif k == "min_area_px":
+            v *= factor(k) ** 2
+        out[k] = v
     return out
+
+
+def ground_metres_per_px(to_ground, width_px: int, height_px: int) -> float:
+    """Ground size of one pixel at the centre of an image (geometric mean of the sizes across
+    and along, in metres), from ``to_ground`` (pixel edges -> metres; a tilted camera's scale
+    changes from row to row, so the centre stands for the image)."""
+    cu, cv = width_px / 2.0, height_px / 2.0
+    x, y = to_ground(np.array([cu - 0.5, cu + 0.5, cu, cu]), np.array([cv, cv, cv - 0.5, cv + 0.5]))
+    across = float(np.hypot(x[1] - x[0], y[1] - y[0]))
+    along = float(np.hypot(x[3] - x[2], y[3] - y[2]))
+    return float(np.sqrt(across * along))
+
+
+def ground_scaled_detector(section: dict, to_ground, scale: float = 1.0):
+    """``exg-improved`` with the parameters of :func:`params_from` converted to the ground
+    scale that ``to_ground`` (the camera model, for images of ``scale`` times full
+    resolution) gives at the centre of each image size it meets."""
+    built: dict[tuple[int, int], object] = {}
+
+    def detect(image_bgr: np.ndarray) -> np.ndarray:
+        h, w = image_bgr.shape[:2]
+        if (w, h) not in built:
+            built[(w, h)] = exg_improved_detector(**params_from(section, scale, ground_metres_per_px(to_ground, w, h)))
+        return built[(w, h)](image_bgr)
+
+    return detect

@@ -3,24 +3,32 @@
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 
 from ..errors import FieldevalError
+from .detectors import PHOTO_METRES_PER_PX
+
+#: Default torch threads of ``detector eval``: on 2 shared cores, 2 threads collapse when
+#: another process is busy (measured: models/README.md, "Speed").
+EVAL_THREADS = 1
 
 
 def add_subcommands(subparsers) -> None:
     p = subparsers.add_parser("detector", help="train and evaluate plant detectors (Nasir Table 5)",
                               description="Train the YOLO-style grid detector on CPU, or evaluate a detector "
-                                          "(a model file or a classical one) with P, R, F1, mAP@50, mAP@50:95, FPS.")
+                                          "(a model file or a classical one) with P, R, F1, mAP@50, mAP@50:95, FPS.",
+                              epilog="example:\n  fieldeval detector eval --model models/nasir2023_sim.pt "
+                                     "--data sample_logs/nasir2023_tobacco.mcap")
     sub = p.add_subparsers(dest="detector_command", metavar="ACTION")
 
     t = sub.add_parser("train", help="train a detector on a YOLO folder or on logs with ground-truth boxes",
                        description="Train on DIR/images + DIR/labels (YOLO format) or on logs carrying per-frame "
                                    "ground-truth boxes (e.g. the simulator's). A validation split (whole scenes, or "
                                    "the last frames of each log) drives early stopping on mAP@50 and picks the "
-                                   "confidence that maximizes F1. Deterministic for a seed unless --minutes cuts it.")
+                                   "confidence that maximizes F1. Deterministic for a seed unless --minutes cuts it.",
+                       epilog="example:\n  fieldeval detector train --data e1.mcap e2.mcap --out model.pt --epochs 2\n"
+                              "  fieldeval detector train --data photos/ --init models/nasir2023_sim.pt --out m.pt")
     t.add_argument("--data", nargs="+", required=True, help="a YOLO-format folder, or log files / folders of logs")
     t.add_argument("--out", required=True, help="model file to write (.pt)")
     t.add_argument("--minutes", type=float, default=30.0, help="wall-clock cap on training (default 30)")
@@ -35,13 +43,18 @@ def add_subcommands(subparsers) -> None:
     t.add_argument("--init", help="start from this fieldeval model (fine-tuning, e.g. from one trained on "
                                   "simulated logs); default: from scratch")
     t.add_argument("--every", type=int, default=1, help="logs: use every n-th frame")
+    t.add_argument("--domain", choices=["auto", "sim", "real"], default="auto",
+                   help="what the training images are, recorded in the model file (default auto: 'sim' when "
+                        "all data are logs with ground-truth boxes, i.e. the simulator's, else 'real')")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(func=cmd_train)
 
     e = sub.add_parser("eval", help="evaluate a detector: precision, recall, F1, mAP@50, mAP@50:95, fps",
                        description="Run a detector over a YOLO folder or logs with ground-truth boxes and print "
                                    "(and with --json write) precision, recall, F1 at the operating confidence, "
-                                   "mAP@50 and mAP@50:95 (pycocotools) and frames per second.")
+                                   "mAP@50 and mAP@50:95 (pycocotools) and frames per second.",
+                       epilog="example:\n  fieldeval detector eval --model model.pt --data e3.mcap\n"
+                              "  fieldeval detector eval --detector exg-otsu --data e3.mcap --no-fps")
     what = e.add_mutually_exclusive_group(required=True)
     what.add_argument("--model", help="fieldeval model (.pt), ONNX (.onnx) or TorchScript (.torchscript) file")
     what.add_argument("--detector", choices=["exg-otsu", "exg-improved"], help="a classical detector")
@@ -54,10 +67,19 @@ def add_subcommands(subparsers) -> None:
     e.add_argument("--layout", default="auto", choices=["auto", "yolov5", "yolov8"],
                    help="output layout of an imported model")
     e.add_argument("--classes", help="comma-separated class names of an imported model")
-    e.add_argument("--threads", type=int, default=2, help="CPU threads for the network (default 2)")
+    e.add_argument("--threads", type=int, default=EVAL_THREADS,
+                   help=f"CPU threads for the network (default {EVAL_THREADS}: on a shared 2-core machine a "
+                        "second thread makes it slower, not faster; see models/README.md)")
     e.add_argument("--pipeline", help="take the classical detector's parameters from this pipeline's [detect]")
+    e.add_argument("--mm-per-px", type=float, default=PHOTO_METRES_PER_PX * 1000.0,
+                   help="ground size of a pixel at the images' full size: exg-otsu merges by ground distance and "
+                        "exg-improved's built-in sizes follow it "
+                        f"(no camera model is read here, for image folders and logs alike; default "
+                        f"{PHOTO_METRES_PER_PX * 1000.0:g}: the "
+                        "ARAL tobacco photos, 640 x 480 over 0.48 m)")
     e.add_argument("--every", type=int, default=1, help="logs: use every n-th frame")
     e.add_argument("--no-fps", action="store_true", help="skip the timing pass")
+    e.add_argument("--quiet", action="store_true", help="no progress bar")
     e.set_defaults(func=cmd_eval)
     p.set_defaults(func=lambda a: (p.print_help(), 1)[1])
 
@@ -90,11 +112,15 @@ def cmd_train(args: argparse.Namespace) -> int:
     cfg = TrainConfig(input_size_px=args.input_size, epochs=args.epochs, minutes=args.minutes,
                       batch_size=args.batch_size, val_fraction=args.val_fraction, seed=args.seed,
                       threads=args.threads, patience_epochs=args.patience, init_from=args.init or "")
-    header = train(samples, classes, args.out, cfg, data_label=" ".join(args.data), progress=not args.quiet)
+    domain = None if args.domain == "auto" else args.domain
+    header = train(samples, classes, args.out, cfg, data_label=" ".join(args.data), progress=not args.quiet,
+                   domain=domain)
     tr = header["training"]
     print(f"{args.out}: classes {', '.join(header['classes'])}, input {header['input_size_px']} px, "
-          f"confidence {header['confidence']:.3f}; validation mAP@50 {tr['val_map50']:.3f}, F1 {tr['val_f1']:.3f} "
-          f"({tr['validation_images']} images, {tr['validation']}); {tr['stop']}, {tr['train_seconds'] / 60:.1f} min")
+          f"domain {header['domain']}, confidence {header['confidence']:.3f}; validation mAP@50 "
+          f"{tr['val_map50']:.3f}, F1 {tr['val_f1']:.3f} on {tr['validation_images']} images "
+          f"({tr['validation']}); stopped: {tr['stop']}, after {tr['epochs_run']} epochs in "
+          f"{tr['train_seconds'] / 60:.1f} min")
     return 0
 
 
@@ -112,7 +138,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
         if args.pipeline:
             from ..config import load_pipeline, resolve_pipeline_path
             section = load_pipeline(resolve_pipeline_path(args.pipeline))["detect"]
-        det = classical(args.detector, section)
+        if not (math.isfinite(args.mm_per_px) and args.mm_per_px > 0):
+            raise FieldevalError(f"--mm-per-px must be a positive number, got {args.mm_per_px}")
+        det = classical(args.detector, section, metres_per_px=args.mm_per_px / 1000.0)
         name = args.detector
     else:
         det = load_model(args.model, input_size_px=args.input_size, confidence=args.confidence,
@@ -120,10 +148,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
         name = args.model
     samples, classes = _load(args.data, None, args.every)
     n_classes = max(len(classes), len(getattr(det, "classes", None) or []))
-    res = evaluate_detector(det, samples, n_classes=n_classes, iou=args.iou, fps=not args.no_fps)
+    res = evaluate_detector(det, samples, n_classes=n_classes, iou=args.iou, fps=not args.no_fps,
+                            progress=not args.quiet, where=" ".join(args.data))
     res["detector"] = name
     res["data"] = " ".join(args.data)
-    print(f"{name} on {res['data']} ({res['images']} images, {res['boxes']} boxes)")
+    trained = f"; trained on {res['domain']} images" if res.get("domain") else ""
+    print(f"{name} on {res['data']} ({res['images']} images, {res['boxes']} boxes{trained})")
     print(f"  precision {_fmt(res['precision'])}  recall {_fmt(res['recall'])}  F1 {_fmt(res['f1'])}  "
           f"(confidence {res['confidence']:.3f}, IoU {args.iou:g}; TP {res['tp']} FP {res['fp']} FN {res['fn']})")
     size = f"{res['input_size_px']} px input" if res["input_size_px"] else "native resolution"

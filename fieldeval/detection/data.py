@@ -168,16 +168,16 @@ def load_log_samples(paths: Iterable[str | Path], *, frames_topic: str | None = 
     """Frames of logs that carry per-frame ground-truth boxes (role gt_boxes, e.g. the
     simulator's) as samples of one class; ``every``: keep every n-th frame. Truncated
     boxes (clipped by the border) are kept and flagged. Group = the log's file name."""
-    from ..logs import roles
+    from ..logs import ground_truth, images
     from ..logs.reader import open_log
 
     samples: list[Sample] = []
     for path in paths:
         path = Path(path)
         with open_log(path) as log:
-            gt = roles.read_gt_boxes(log, boxes_topic)
+            gt = ground_truth.read_gt_boxes(log, boxes_topic)
             by_stamp = {int(k): g for k, g in gt.groupby("frame_stamp_ns")}
-            for frame in roles.iter_frames(log, frames_topic):
+            for frame in images.iter_frames(log, frames_topic):
                 if frame.index % every:
                     continue
                 if isinstance(frame.data, np.ndarray):

@@ -9,6 +9,7 @@ class) and is callable with the ``(n, 5)`` interface of the detect stage.
 
 from __future__ import annotations
 
+import warnings
 import zipfile
 from pathlib import Path
 
@@ -41,19 +42,22 @@ class ClassicalDetector:
 
 
 #: Ground size of a pixel where no camera model is given: the ARAL tobacco photos, 640 x 480
-#: under a camera about 0.8 m up (0.48 m across).
+#: under a camera about 0.8 m up (0.48 m across). ``fieldeval detector eval --mm-per-px``.
 PHOTO_METRES_PER_PX = 0.00075
 
 
 def classical(name: str, section: dict | None = None, scale: float = 1.0,
               metres_per_px: float = PHOTO_METRES_PER_PX) -> ClassicalDetector:
     """``exg-otsu`` or ``exg-improved`` with the parameters of a pipeline ``[detect]``
-    section (default: the built-in defaults), pixel sizes times ``scale``; ``exg-otsu``
-    merges on flat ground of ``metres_per_px`` at full size."""
+    section (default: the built-in defaults) for images of ``scale`` times full size, on flat
+    ground of ``metres_per_px`` at full size: ``exg-otsu`` merges on it, ``exg-improved``
+    converts its built-in pixel sizes to it (:func:`.classical.params_from`)."""
     from ..config import DEFAULTS
     from ..stages.detect import exg_otsu_detector, flat_ground
     from .classical import exg_improved_detector, params_from
 
+    if not (np.isfinite(metres_per_px) and metres_per_px > 0):
+        raise FieldevalError(f"ground scale must be a positive number of metres per pixel, got {metres_per_px!r}")
     sec = {**DEFAULTS["detect"], **(section or {})}
     if name == "exg-otsu":
         p = {k: sec[k] for k in ("min_exg", "min_contrast_exg", "max_vegetation_fraction", "merge_distance_m",
@@ -61,7 +65,7 @@ def classical(name: str, section: dict | None = None, scale: float = 1.0,
         p["min_area_px"] = max(1, int(round(sec["min_area_px"] * scale * scale)))
         return ClassicalDetector(name, exg_otsu_detector(**p, to_ground=flat_ground(metres_per_px / scale)), p)
     if name == "exg-improved":
-        p = params_from(sec, scale)
+        p = params_from(sec, scale, metres_per_px / scale)
         return ClassicalDetector(name, exg_improved_detector(**p), p)
     raise FieldevalError(f"unknown classical detector {name!r} (known: {', '.join(CLASSICAL)})")
 
@@ -109,3 +113,89 @@ def pipeline_cnn(params: dict):
     return load_model(params["model"], input_size_px=params.get("input_size_px"),
                       confidence=params.get("confidence"), nms_iou=params.get("nms_iou"),
                       threads=params.get("threads", 1), layout=params.get("layout", "auto"))
+
+
+# --------------------------------------------------------------------------------------
+# training domain: a model trained on simulated frames only, meeting real photos
+
+#: Training domains a fieldeval model file records in its header (``domain``).
+DOMAINS = ("sim", "real")
+_LOG_SUFFIXES = (".mcap", ".bag", ".db3")
+
+#: The domain test: over the first ``SIM_CHECK_FRAMES`` frames, a sim-only model that finds
+#: nothing in at least ``SIM_CHECK_EMPTY_SHARE`` of the frames in which ExG's trust test
+#: (:func:`fieldeval.stages.detect.vegetation_split`) sees vegetation (and in at least
+#: ``SIM_CHECK_MIN_GREEN`` of them) has most likely met real photos. Measured with
+#: models/nasir2023_sim.pt at 320 px: empty in 34 of 50 ARAL photos (F1 0.07 on them),
+#: against 4 of 50 frames of the simulated nasir2023 log and 3 of 48 of zhou2021_E3.
+SIM_CHECK_FRAMES = 50
+SIM_CHECK_EMPTY_SHARE = 0.5
+SIM_CHECK_MIN_GREEN = 10
+_CHECK_SIDE_PX = 160
+
+
+class DomainWarning(UserWarning):
+    """A model trained on simulated frames only finds (almost) nothing in frames with plants."""
+
+
+def model_domain(header: dict) -> str | None:
+    """The training domain of a model header: its ``domain``; for files written before it
+    was recorded, ``"sim"`` when every training input was a log file (only the simulator's
+    logs carry per-frame ground-truth boxes), else None (unknown)."""
+    if header.get("domain") in DOMAINS:
+        return header["domain"]
+    data = str((header.get("training") or {}).get("data", "")).split()
+    return "sim" if data and all(d.lower().endswith(_LOG_SUFFIXES) for d in data) else None
+
+
+def has_vegetation(image_bgr: np.ndarray) -> bool:
+    """Whether ExG's trust test (default ``[detect]`` thresholds) finds vegetation in view."""
+    import cv2
+
+    from ..config import DEFAULTS
+    from ..stages.detect import excess_green_signed, vegetation_split
+
+    h, w = image_bgr.shape[:2]
+    s = min(1.0, _CHECK_SIDE_PX / max(h, w))
+    img = image_bgr if s == 1.0 else cv2.resize(image_bgr, (max(1, round(w * s)), max(1, round(h * s))),
+                                                 interpolation=cv2.INTER_AREA)
+    d = DEFAULTS["detect"]
+    return vegetation_split(excess_green_signed(img), min_contrast_exg=d["min_contrast_exg"],
+                            max_vegetation_fraction=d["max_vegetation_fraction"]) is not None
+
+
+class DomainWatch:
+    """Watches the first frames a detector sees and warns once (:class:`DomainWarning`, one
+    line) when a sim-only model meets frames that look like real photos with plants (the
+    test of :data:`SIM_CHECK_FRAMES`). Inactive for other detectors: costs nothing then."""
+
+    def __init__(self, detector, where: str, *, frames: int = SIM_CHECK_FRAMES):
+        self.detector_name = Path(str(getattr(detector, "path", "model"))).name
+        self.where, self.limit = where, frames
+        self.done = getattr(detector, "domain", None) != "sim"
+        self.frames = self.green = self.green_empty = 0
+        self.message: str | None = None
+
+    def see(self, image_bgr: np.ndarray, n_boxes: int) -> None:
+        """Count one frame and its number of detections (at the detector's operating confidence)."""
+        if self.done:
+            return
+        self.frames += 1
+        if has_vegetation(image_bgr):
+            self.green += 1
+            self.green_empty += int(n_boxes) == 0
+        if self.frames >= self.limit:
+            self.finish()
+
+    def finish(self) -> str | None:
+        """Decide on the frames seen so far (once); the warning text, or None."""
+        if self.done:
+            return self.message
+        self.done = True
+        if self.green >= SIM_CHECK_MIN_GREEN and self.green_empty >= SIM_CHECK_EMPTY_SHARE * self.green:
+            self.message = (f"{self.where}: model {self.detector_name} was trained on simulated frames only and "
+                            f"finds no plant in {self.green_empty} of the {self.green} frames (of the first "
+                            f"{self.frames}) in which ExG sees vegetation: for real photos use a model trained "
+                            "on real photos (models/README.md)")
+            warnings.warn(self.message, DomainWarning, stacklevel=2)
+        return self.message

@@ -60,6 +60,7 @@ class GridCnnDetector:
 
         from ..pipeline import file_sha256
         from .checkpoint import load_checkpoint
+        from .detectors import model_domain
         from .model import GridDetector, fuse_conv_bn
 
         self.path = Path(path)
@@ -78,6 +79,7 @@ class GridCnnDetector:
         self.input_size_px = _check_size(input_size_px or header["input_size_px"], self.stride, f"model {self.path}")
         self.confidence = float(header.get("confidence", 0.25) if confidence is None else confidence)
         self.nms_iou = float(header.get("nms_iou", 0.45) if nms_iou is None else nms_iou)
+        self.domain = model_domain(header)     # "sim", "real" or None (unknown)
         self.sha256 = file_sha256(self.path)
         if threads:
             torch.set_num_threads(int(threads))

@@ -3,8 +3,9 @@ of the classical detector (Zhou Eq 1-3), its improved variant and the CNN at two
 sizes, next to the paper's YOLOv5n row.
 
 The quality figures are deterministic and go to ``table5.{md,tex,csv}`` and tables.json
-(rounded to 4 decimals); frames per second are wall-clock figures and go to
-``table5_fps.{md,tex,csv}`` only, which byte-for-byte staleness checks must skip.
+(rounded to 4 decimals). Frames per second are wall-clock figures: they are measured and
+written (``table5_fps.{md,tex,csv}``) only when asked (``fieldeval tables --timings``), so
+that the committed ``reports/`` holds no timings and regenerates bit for bit.
 """
 
 from __future__ import annotations
@@ -51,8 +52,8 @@ def table5_rows(logs: list[str | Path], detect_section: dict, *, sizes_px=CNN_SI
     return rows + [PAPER_ROW], fps_rows + [PAPER_FPS]
 
 
-def write_table5(logs: dict[str, Path], out_dir: Path) -> tuple[list[dict], list[Path]]:
-    """Write table5 and table5_fps for the logs (each log's own pipeline; the first one's
+def write_table5(logs: dict[str, Path], out_dir: Path, timings: bool = False) -> tuple[list[dict], list[Path]]:
+    """Write table5 (and with ``timings`` table5_fps) for the logs (the first one's pipeline
     [detect] section configures the detectors). Returns the quality rows and the files."""
     from ..config import load_pipeline
     from ..logs.reader import open_log
@@ -62,12 +63,15 @@ def write_table5(logs: dict[str, Path], out_dir: Path) -> tuple[list[dict], list
     paths = list(logs.values())
     with open_log(paths[0]) as log:
         section = load_pipeline(pipeline_for_log(log, None))["detect"]
-    rows, fps_rows = table5_rows(paths, section)
+    rows, fps_rows = table5_rows(paths, section, fps=timings)
     n = len(paths)
     written = list(write_table(rows, COLUMNS, out_dir, "table5", float_digits={"*": 3},
                                caption=f"Detector performance on the frames of {n} log(s) (Nasir et al. 2023, "
                                        "Table 5): IoU 0.5, truncated boxes ignored; F1 at each detector's "
-                                       "operating confidence.").values())
+                                       "operating confidence; precision, recall, f1, map50 (mAP@50) and "
+                                       "map50_95 (mAP@50:95): docs/metrics.md.").values())
+    if not timings:
+        return rows, written
     written += write_table(fps_rows, FPS_COLUMNS, out_dir, "table5_fps", float_digits={"*": 1},
                            caption="Detector speed, frames per second end to end, single process "
                                    "(wall clock: differs between runs and machines).").values()

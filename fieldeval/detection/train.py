@@ -85,6 +85,12 @@ def validation_split(samples: list[Sample], fraction: float, seed: int, *, block
     return keep.tolist(), held.tolist(), f"whole scenes ({len(set(groups[held]))} of {groups.max() + 1})"
 
 
+def _describe(counts: dict) -> str:
+    """``summary()`` counts as words: "150 images, 1761 boxes, 3 without boxes"."""
+    return (f"{counts['images']} images, {counts['boxes']} boxes"
+            + (f", {counts['images_without_boxes']} without boxes" if counts.get("images_without_boxes") else ""))
+
+
 def _batch(pool, indices, size, rng, cfg):
     import torch
 
@@ -142,11 +148,18 @@ def _param_groups(model, weight_decay: float):
     return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
 
 
+def data_domain(samples: list[Sample]) -> str:
+    """``"sim"`` when every sample came from a log (per-frame ground-truth boxes: the
+    simulator's), else ``"real"`` (labelled photos)."""
+    return "sim" if samples and all(s.group for s in samples) else "real"
+
+
 def train(samples: list[Sample], classes: list[str], out_path: str | Path, cfg: TrainConfig = TrainConfig(), *,
           val_samples: list[Sample] | None = None, data_label: str = "", progress: bool = True,
-          log=None) -> dict:
+          log=None, domain: str | None = None) -> dict:
     """Train, keep the best EMA weights by validation mAP@50, pick the confidence that
-    maximizes validation F1, write the model file; returns its header."""
+    maximizes validation F1, write the model file; returns its header. ``domain`` (``sim``
+    / ``real``, recorded in the header) defaults to :func:`data_domain` of ``samples``."""
     import torch
 
     from .anchors import kmeans_anchors
@@ -159,6 +172,10 @@ def train(samples: list[Sample], classes: list[str], out_path: str | Path, cfg: 
         raise FieldevalError(f"input size {cfg.input_size_px} px must be a multiple of 32")
     if not samples:
         raise FieldevalError("no training images")
+    if domain is None:
+        domain = data_domain(samples)
+    if domain not in ("sim", "real"):
+        raise FieldevalError(f"training domain must be 'sim' or 'real', got {domain!r}")
     seed_everything(cfg.seed, cfg.threads)
     rng = np.random.default_rng(cfg.seed)
     if val_samples is None:
@@ -170,7 +187,7 @@ def train(samples: list[Sample], classes: list[str], out_path: str | Path, cfg: 
     if not val_set:
         val_set, how = train_set, "training set (nothing could be held out)"
     say = log or (lambda m: print(m, file=sys.stderr, flush=True))
-    say(f"train: {summary(train_set)}; validation ({how}): {summary(val_set)}")
+    say(f"train: {_describe(summary(train_set))}; validation ({how}): {_describe(summary(val_set))}")
 
     size = cfg.input_size_px
     # anchors: k-means on the boxes as the letterbox fits them into the input
@@ -202,7 +219,7 @@ def train(samples: list[Sample], classes: list[str], out_path: str | Path, cfg: 
     best = {"map50": -1.0, "map50_95": -1.0, "epoch": -1}
     best_state = copy.deepcopy(ema.state_dict())
     t0 = time.perf_counter()
-    stop_reason = "epochs"
+    stop_reason = "schedule complete"
     updates = 0
     history: list[list[float]] = []
     bar = None
@@ -259,7 +276,7 @@ def train(samples: list[Sample], classes: list[str], out_path: str | Path, cfg: 
     conf, f1 = best_f1_confidence(val_set, dets, n_classes=len(classes), floor=0.001)
     header = {
         "arch": arch, "classes": list(classes), "input_size_px": size, "confidence": round(conf, 6),
-        "nms_iou": cfg.nms_iou,
+        "nms_iou": cfg.nms_iou, "domain": domain,
         "training": {
             "data": data_label, "init_from": init_note, "seed": cfg.seed, "threads": cfg.threads, "epochs_run": epoch + 1,
             "best_epoch": best["epoch"] + 1, "stop": stop_reason, "train_images": len(train_set),
@@ -271,6 +288,7 @@ def train(samples: list[Sample], classes: list[str], out_path: str | Path, cfg: 
         },
     }
     save_checkpoint(out_path, best_state, header)
-    say(f"train: {stop_reason} after {epoch + 1} epochs in {elapsed / 60:.1f} min; best epoch {best['epoch'] + 1}: "
+    say(f"train: stopped after {epoch + 1} epochs ({stop_reason}) in {elapsed / 60:.1f} min; "
+        f"best epoch {best['epoch'] + 1}: "
         f"val mAP@50 {best['map50']:.3f}, mAP@50:95 {best['map50_95']:.3f}, F1 {f1:.3f} at confidence {conf:.3f}")
     return header

@@ -60,7 +60,7 @@ class ControllerConfig:
     filter_cutoff_hz: float = 20.0
     integral_error_limit_pa: float | None = None
 
-    def with_(self, **changes) -> "ControllerConfig":
+    def with_(self, **changes) -> ControllerConfig:
         return replace(self, **changes)
 
 
@@ -71,10 +71,12 @@ class CascadedController:
     Integral: forward Euler. Anti-windup: ``clamp`` (conditional integration: the integrator
     stops while the output is saturated and the error would drive it further), ``freeze``
     (no integration at all while saturated), ``back_calculation`` (the integrator is pulled
-    back by (u_sat - u) / T_t), or ``none``. ``simulate`` inlines this same law for speed.
+    back by (u_sat - u) / T_t), or ``none``. ``simulate`` calls :meth:`step` once per sample
+    period; the products it needs every step (K_i T_s, 1 / T_s, T_s / T_t) are formed once.
     """
 
-    __slots__ = ("cfg", "ts_s", "kp", "kd", "ki", "integral", "p_prev", "ff", "u", "e_lim")
+    __slots__ = ("cfg", "ts_s", "kp", "kd", "ki", "integral", "p_prev", "ff", "u", "e_lim",
+                 "_inv_ts", "_ki_ts", "_bc", "_lo", "_hi", "_pref", "_aw", "_e_lim")
 
     def __init__(self, cfg: ControllerConfig):
         if cfg.anti_windup not in ANTI_WINDUP:
@@ -94,6 +96,13 @@ class CascadedController:
         self.integral = 0.0
         self.p_prev: float | None = None
         self.u = cfg.pwm_min
+        self._inv_ts = 1.0 / self.ts_s
+        self._ki_ts = self.ki * self.ts_s
+        self._bc = self.ts_s / cfg.tracking_time_s
+        self._lo, self._hi = float(cfg.pwm_min), float(cfg.pwm_max)
+        self._pref = float(cfg.p_ref_pa)
+        self._aw = ANTI_WINDUP.index(cfg.anti_windup)
+        self._e_lim = -1.0 if cfg.integral_error_limit_pa is None else float(cfg.integral_error_limit_pa)
 
     def feedforward(self, n_open: int) -> float:
         """f(P_ref, N_n) of Eq 11 (0 without feed-forward)."""
@@ -110,22 +119,25 @@ class CascadedController:
         self.u = float(min(max(u_pwm, self.cfg.pwm_min), self.cfg.pwm_max))
 
     def step(self, p_filt_pa: float, n_open: int) -> float:
-        cfg = self.cfg
-        e = cfg.p_ref_pa - p_filt_pa
-        rate = 0.0 if self.p_prev is None else (p_filt_pa - self.p_prev) / self.ts_s
+        """One sample period: the PWM for the filtered pressure ``p_filt_pa`` with ``n_open``
+        valves commanded open (Eq 10, plus f(P_ref, N_n) of Eq 11)."""
+        e = self._pref - p_filt_pa
+        dp = 0.0 if self.p_prev is None else p_filt_pa - self.p_prev
         self.p_prev = p_filt_pa
-        v = self.feedforward(n_open) + self.kp * e - self.kd * rate + self.integral
-        u = min(max(v, cfg.pwm_min), cfg.pwm_max)
-        e_i = e if self.e_lim is None else min(max(e, -self.e_lim), self.e_lim)
-        di = self.ki * e_i * self.ts_s
-        if cfg.anti_windup == "clamp":
-            if not ((v > cfg.pwm_max and di > 0) or (v < cfg.pwm_min and di < 0)):
+        v = self.feedforward(n_open) + self.kp * e - self.kd * dp * self._inv_ts + self.integral
+        lo, hi = self._lo, self._hi
+        u = hi if v > hi else (lo if v < lo else v)
+        lim = self._e_lim                              # < 0: no limit
+        di = self._ki_ts * (e if lim < 0.0 else (lim if e > lim else (-lim if e < -lim else e)))
+        aw = self._aw
+        if aw == 0:                                    # clamp: conditional integration
+            if not ((v > hi and di > 0.0) or (v < lo and di < 0.0)):
                 self.integral += di
-        elif cfg.anti_windup == "freeze":
+        elif aw == 1:                                  # freeze while saturated
             if v == u:
                 self.integral += di
-        elif cfg.anti_windup == "back_calculation":
-            self.integral += di + (u - v) * self.ts_s / cfg.tracking_time_s
+        elif aw == 2:                                  # back-calculation
+            self.integral += di + (u - v) * self._bc
         else:
             self.integral += di
         self.u = u
@@ -145,7 +157,7 @@ def feedforward_from_table(rows, n_max: int | None = None) -> tuple[float, ...]:
         try:
             n, pwm = int(r["open_valves"]), float(r["pwm"])
         except (KeyError, TypeError, ValueError):
-            raise FieldevalError(f"feed-forward table: each row needs open_valves and pwm, got {r!r}")
+            raise FieldevalError(f"feed-forward table: each row needs open_valves and pwm, got {r!r}") from None
         pts.setdefault(n, []).append(pwm)
     if not pts:
         raise FieldevalError("feed-forward table: no rows")
@@ -160,7 +172,7 @@ def feedforward_from_table(rows, n_max: int | None = None) -> tuple[float, ...]:
 def feedforward_from_plant(params, p_ref_pa: float) -> tuple[float, ...]:
     """f(P_ref, N_n) from the plant model: the steady-state PWM holding ``p_ref_pa`` with n
     nozzles of the boom's mean orifice coefficient open (a model-made Table 4 at any P_ref)."""
-    from .plant import pwm_for_flow
+    from .boom import pwm_for_flow
 
     k_mean = float(np.mean(params.nozzle_k_lpm_per_sqrt_pa))
     out = [0.0]
@@ -235,7 +247,8 @@ def linearized_loop(params, p_ref_pa: float, n_open: int | None = None, rate_hz:
 
     Returns ``(G, parts)``: a function of w (rad/s) and the linear model's coefficients.
     """
-    from .plant import LPM_PER_M3_S, pump_free_flow_lpm, pwm_for_flow, PUMP_TABLE_STEP_PWM
+    from ..units import LPM_PER_M3_S
+    from .boom import PUMP_TABLE_STEP_PWM, pump_free_flow_lpm, pwm_for_flow
 
     n = params.n_nozzles if n_open is None else int(n_open)
     k = np.asarray(params.nozzle_k_lpm_per_sqrt_pa, float)

@@ -25,9 +25,10 @@ import numpy as np
 import pandas as pd
 
 from ..errors import FieldevalError
+from ..units import NS, PA_PER_PSI
+from .boom import BoomParams, open_count, valve_opening
 from .control import CONTROLLERS, feedforward_from_table, make_controller
 from .identify import NASIR_TABLE4, steady_states
-from .plant import NS, PA_PER_PSI, BoomParams, open_count, valve_opening
 from .replay import evaluate_pressure
 from .simulate import simulate
 
@@ -159,12 +160,13 @@ def plot_fig12(path: str | Path) -> Path:
         t, p = trace(fig12_experiment(TABLE67_CLOSED, c)[0])
         ax_b.plot(t, p, lw=1.0, label=lab)
     for ax, title in ((ax_a, "(a) cascaded controller"), (ax_b, f"(b) {TABLE67_CLOSED} valves closed")):
-        ax.axhline(P_REF_PA / PA_PER_PSI, color="0.5", lw=0.6, ls="--")
+        ax.axhline(P_REF_PA / PA_PER_PSI, color="0.5", lw=0.6, ls="--", label=f"set point {P_REF_PA / PA_PER_PSI:.0f} psi")
         ax.set_xlabel("time (s)")
         ax.set_title(title)
         ax.legend(loc="lower right", fontsize=8)
         ax.grid(alpha=0.3)
-    ax_a.set_ylabel("boom pressure (psi)")
+    ax_a.set_ylabel("boom pressure (psi, 10 Hz low-pass)")
+    fig.suptitle("Boom pressure after valves close at t = 0 (Nasir et al. 2023, Fig 12; simulated boom)", fontsize=9)
     fig.tight_layout()
     buf = io.BytesIO()
     fmt = path.suffix.lower().lstrip(".") or "png"

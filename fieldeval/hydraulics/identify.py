@@ -24,7 +24,8 @@ import numpy as np
 import pandas as pd
 
 from ..errors import FieldevalError
-from .plant import NS, PA_PER_PSI, BoomParams, valve_columns, valve_opening
+from ..units import NS, PA_PER_PSI
+from .boom import BoomParams, valve_columns, valve_opening
 
 #: Nasir et al. 2023 Table 4: valve states n1..n5, PWM, flow (l/min), pressure (psi).
 NASIR_TABLE4 = (
@@ -164,7 +165,7 @@ def fit_pump_curve(pwm, flow_lpm, pressure_pa, shutoff_pa: float = NASIR_PUMP_SH
     Fit quality: flow residuals at the steady states and the leave-one-out relative PWM error
     (the PWM predicted for each interior steady state by a curve built without it).
     """
-    from .plant import pump_flow_lpm, pwm_for_flow
+    from .boom import pump_flow_lpm, pwm_for_flow
 
     u = np.asarray(pwm, float)
     q = np.asarray(flow_lpm, float)
@@ -205,7 +206,9 @@ def identify_steady_state(rows, shutoff_pa: float = NASIR_PUMP_SHUTOFF_PA, base:
     """
     rows = list(rows)
     if not rows:
-        raise FieldevalError("identify: no steady states")
+        raise FieldevalError("identify: no steady states: it needs rows of valve states, PWM, flow and pressure, "
+                             "one per valve combination held at a steady pressure (steady_states() of a Table 4 "
+                             "experiment log with a flow meter)")
     for r in rows:
         for key in ("pwm", "flow_lpm"):
             if key not in r:

@@ -20,9 +20,10 @@ import numpy as np
 import pandas as pd
 
 from ..errors import FieldevalError
+from ..units import NS, PA_PER_PSI
+from .boom import BoomParams, open_count, valve_columns, valve_opening
 from .control import CONTROLLERS, make_controller
 from .indices import error_indices, lowpass, settle_time, snr_db, step_metrics
-from .plant import NS, PA_PER_PSI, BoomParams, open_count, valve_columns, valve_opening
 from .simulate import simulate
 
 #: Evaluation filter: zero-phase first-order Butterworth (its step response does not ring,
@@ -35,7 +36,7 @@ SETTLING_HOLD_S = 0.2
 #: A trace that starts below this fraction of P_ref begins with a start-up step (Table 7).
 STARTUP_FRACTION = 0.5
 #: Most points of a uniform time grid (the resampled pressure, a re-simulation): 10 M, about
-#: 2.8 h at 1 kHz. Spans come from the log's cleaned signals (fieldeval.logs.roles), so this
+#: 2.8 h at 1 kHz. Spans come from the log's cleaned signals (fieldeval.logs.signals), so this
 #: only stops a span that no log of a sprayer has (an unchecked stamp far in the future)
 #: with one line instead of an allocation of gigabytes.
 MAX_GRID_POINTS = 10_000_000
@@ -182,7 +183,7 @@ def resimulate(valves: pd.DataFrame, controller: str, p_ref_pa: float, params: B
     cols = valve_columns(valves)
     if len(cols) != params.n_nozzles:
         raise FieldevalError(f"resimulate: the valve commands have {len(cols)} nozzles but the boom model has "
-                             f"{params.n_nozzles}; pass params=plant.params_for_rig(...) for this boom")
+                             f"{params.n_nozzles}; pass params=boom.params_for_rig(...) for this boom")
     cfg = make_controller(controller, params, p_ref_pa, **controller_kw)
     t0 = int(valves["t_ns"].min()) if t_start_ns is None else int(t_start_ns)
     t1 = int(valves["t_ns"].max()) + 2 * NS if t_end_ns is None else int(t_end_ns)

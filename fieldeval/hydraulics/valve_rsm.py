@@ -1,6 +1,7 @@
 """Solenoid valve response time (Zhou et al. 2021, "Solenoid valve response time analysis",
 Eq 4-5, Fig 2): per-pulse opening/closing times from a pulse-experiment log, the Box-Behnken
-design, the second-order response-surface fit and its optimum inside the tested box.
+design, the second-order response-surface fit and its minimum over the tested box (which may
+lie on the box's faces: factors at a bound of their tested range).
 
 Fig 2: t1 control signal starts, t2 the pressure near the nozzle reaches P_a (valve about
 fully open), t3 control signal ends, t4 the pressure falls to P_b (valve about closed);

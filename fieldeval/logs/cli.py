@@ -19,7 +19,10 @@ def add_subcommands(subparsers) -> None:
         "inspect", help="show what a log holds: topics, rates, gaps, roles, damage",
         description="Print a log's format, size, time span, metadata, one line per topic "
                     "(type, count, median rate, gaps longer than 3x the median period) and which "
-                    "pipeline roles it has. Reads MCAP files, ROS 2 bag folders and ROS 1 bags.")
+                    "pipeline roles it has. Reads MCAP files, ROS 2 bag folders and ROS 1 bags.",
+        epilog="example:\n"
+               "  fieldeval inspect sample_logs/zhou2021_E3.mcap\n"
+               "  fieldeval inspect my_bag/ --pipeline pipelines/zhou2021.toml --json")
     p.add_argument("log", help="MCAP file, ROS 2 bag folder (or its .db3) or ROS 1 .bag")
     p.add_argument("--pipeline", metavar="FILE",
                    help="pipeline file whose [topics] bind the roles (default: the pipeline named "

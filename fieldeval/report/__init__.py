@@ -10,7 +10,7 @@ from typing import Any
 import jsonschema
 
 from ..errors import FieldevalError
-from ..logs.msgdefs import schemas_dir
+from ..resources import schemas_dir
 
 METRICS_SCHEMA_ID = "fieldeval/metrics/1"
 

@@ -15,10 +15,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ..logs import roles
+from ..logs import images
 from ..logs.reader import open_log
-
-NS = 1_000_000_000
+from ..units import NS
 
 
 def _boxes(df: pd.DataFrame, cols: tuple[str, str, str, str]) -> tuple[np.ndarray, np.ndarray]:
@@ -40,7 +39,7 @@ def export_rerun(log_path: str | Path, run_dir: str | Path, rrd_path: str | Path
         t0 = log.start_ns or 0
         by_frame = dets.groupby("stamp_ns") if dets is not None else None
         gt_by = gts.groupby("frame_stamp_ns") if gts is not None else None
-        for frame in roles.iter_frames(log, topics["frames"]):
+        for frame in images.iter_frames(log, topics["frames"]):
             rec.set_time("time", duration=(frame.stamp_ns - t0) / NS)
             if isinstance(frame.data, np.ndarray):
                 rec.log("camera/image", rr.Image(frame.data, color_model="BGR"))

@@ -12,11 +12,19 @@ def add_subcommands(subparsers) -> None:
     p = subparsers.add_parser(
         "simulate", help="write a simulated sprayer log (MCAP) with ground truth",
         description="Simulate a field run and write its MCAP log (frames, encoders, pressure, pump, "
-                    "valve commands, ground truth). The defaults regenerate sample_logs/<scenario>.mcap bit for bit.")
+                    "valve commands, ground truth), or one of the bench experiments (zhou2021_valve_bench for "
+                    "`fieldeval valve fit`, nasir2023_table4 for `fieldeval boom identify`). The defaults "
+                    "regenerate sample_logs/<scenario>.mcap bit for bit.",
+        epilog="example:\n"
+               "  fieldeval simulate --list\n"
+               "  fieldeval simulate --scenario zhou2021_E1 --out e1.mcap --seed 7 --length-factor 0.5\n"
+               "  fieldeval simulate --scenario zhou2021_E2 --out e2.mcap --width 640 --height 480 --fps 30\n"
+               "  fieldeval simulate --scenario zhou2021_valve_bench --out bench.mcap")
     p.add_argument("--scenario", help="scenario name (see --list)")
     p.add_argument("--out", help="output .mcap file")
     p.add_argument("--seed", type=int, default=None, help="random seed (default: the scenario's)")
-    p.add_argument("--length-factor", type=float, default=1.0, help="make the field this many times longer")
+    p.add_argument("--length-factor", type=float, default=1.0,
+                   help="make the field this many times longer (0.5: half the plants, half the log)")
     p.add_argument("--width", type=int, default=None, help="image width in pixels (intrinsics scale with it)")
     p.add_argument("--height", type=int, default=None, help="image height in pixels")
     p.add_argument("--fps", type=float, default=None, help="camera frame rate")
@@ -39,7 +47,16 @@ def run_simulate(args: argparse.Namespace) -> int:
         return 0
     if not args.scenario or not args.out:
         raise FieldevalError("simulate needs --scenario NAME and --out FILE (or --list)")
+    known = sorted([*SCENARIOS, *benches])
+    if args.scenario not in known:
+        raise FieldevalError(f"unknown scenario {args.scenario!r}; known scenarios: {', '.join(known)} "
+                             "(`fieldeval simulate --list` describes them)")
     if args.scenario in benches:
+        field_only = [f"--{k.replace('_', '-')}" for k, v in (("length_factor", args.length_factor != 1.0),
+                      ("width", args.width), ("height", args.height), ("fps", args.fps)) if v]
+        if field_only:
+            raise FieldevalError(f"{' '.join(field_only)}: field scenarios only; {args.scenario} is a bench "
+                                 "experiment with its own fixed design (it takes --seed)")
         _, write, next_step = benches[args.scenario]
         write(args.out, 0 if args.seed is None else args.seed)
         print(f"{args.out}: {args.scenario} (analyse it with `{next_step} {args.out}`)")

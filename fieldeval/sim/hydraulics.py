@@ -13,8 +13,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..hydraulics import control, plant
+from ..hydraulics import boom, control
 from ..hydraulics.simulate import simulate
+from ..units import PA_PER_PSI
 from .truth import valve_opening
 
 DT_S = 0.001
@@ -33,25 +34,18 @@ class BoomTrace:
     sensor_variance_pa2: float
 
 
-def boom_params(rig) -> plant.BoomParams:
+def boom_params(rig) -> boom.BoomParams:
     """Nasir's calibrated plant as is for a five-nozzle boom at 20 psi, else scaled to the rig."""
-    base = plant.BoomParams()
-    if rig.n_nozzles == base.n_nozzles and math.isclose(rig.nominal_pressure_pa, 20 * 6894.757, rel_tol=1e-3):
+    base = boom.BoomParams()
+    if rig.n_nozzles == base.n_nozzles and math.isclose(rig.nominal_pressure_pa, 20 * PA_PER_PSI, rel_tol=1e-3):
         return base
-    return plant.params_for_rig(rig.n_nozzles, rig.nozzle_flow_lpm, rig.nominal_pressure_pa)
-
-
-def with_relief(params: plant.BoomParams, p_ref_pa: float, crack_frac: float, nozzles: float) -> plant.BoomParams:
-    """A relief valve opening at ``crack_frac * p_ref_pa`` that passes ``nozzles`` nozzles' flow
-    0.25 * p_ref_pa above its crack pressure."""
-    q_nozzle = float(np.mean(params.nozzle_k_lpm_per_sqrt_pa)) * math.sqrt(p_ref_pa)
-    return params.with_(relief_crack_pa=crack_frac * p_ref_pa, relief_lpm_per_pa=nozzles * q_nozzle / (0.25 * p_ref_pa))
+    return boom.params_for_rig(rig.n_nozzles, rig.nozzle_flow_lpm, rig.nominal_pressure_pa)
 
 
 def boom_trace(sc, rig, intervals: list[list[tuple[float, float]]], t_end_s: float, seed: int) -> BoomTrace:
     """Simulate the boom over [0, t_end_s] under the commanded valve intervals (s)."""
     hs = sc.hydraulics
-    params = with_relief(boom_params(rig), rig.nominal_pressure_pa, hs.relief_crack_frac, hs.relief_nozzles).with_(
+    params = boom.with_relief(boom_params(rig), rig.nominal_pressure_pa, hs.relief_crack_frac, hs.relief_nozzles).with_(
         valve_latency_s=sc.machine.command_latency_s, valve_open_s=sc.machine.valve_open_s,
         valve_close_s=sc.machine.valve_close_s)
     grid = np.arange(int(math.floor(t_end_s / DT_S)) + 1) * DT_S

@@ -11,15 +11,10 @@ from __future__ import annotations
 import math
 import tomllib
 from dataclasses import dataclass
-from pathlib import Path
 
-import fieldeval
-from fieldeval.errors import FieldevalError
-
-
-def pipelines_dir() -> Path:
-    """The repository's pipelines/ folder (next to the package in a source checkout)."""
-    return Path(fieldeval.__file__).resolve().parent.parent / "pipelines"
+from ..errors import FieldevalError
+from ..logs.roles import DEFAULT_TOPICS
+from ..resources import pipelines_dir
 
 
 @dataclass(frozen=True)
@@ -57,14 +52,6 @@ class Rig:
     @property
     def tick_rad(self) -> float:
         return 2.0 * math.pi / self.encoder_ticks_per_rev
-
-
-DEFAULT_TOPICS = {
-    "frames": "/camera/image/compressed", "camera_info": "/camera/camera_info",
-    "wheels": "/wheel/joint_states", "pressure": "/boom/pressure", "pump": "/pump/command",
-    "valves": "/valves/command", "gt_plants": "/ground_truth/plants", "gt_boxes": "/ground_truth/boxes",
-    "gt_pose": "/ground_truth/boom_pose", "gt_stains": "/ground_truth/stains",
-}
 
 
 def load_rig(pipeline_file: str) -> Rig:

@@ -16,22 +16,23 @@ from pathlib import Path
 import numpy as np
 
 from .. import __version__
-from ..hydraulics import control, plant
+from ..hydraulics import boom, control
 from ..hydraulics.identify import NASIR_TABLE4
 from ..hydraulics.simulate import simulate
 from ..logs.writer import McapLogWriter, header
+from ..units import PA_PER_PSI
 
 T0_NS = 1_700_000_000_000_000_000
 TOPIC_FLOW = "/boom/flow"
 BENCH_SCENARIO = "nasir2023_table4"
 BENCH_DESCRIPTION = ("Nasir Table 4: the boom at 20 psi under the cascaded controller with each Table 4 "
                      "valve combination for 4 s; pressure, pump PWM, valves and a flow meter")
-P_REF_PA = 20.0 * 6894.757293168361
+P_REF_PA = 20.0 * PA_PER_PSI
 
 
 def simulate_table4_bench(out: str | Path, seed: int = 0, hold_s: float = 4.0) -> dict:
     """Write the log; return the model's own steady states (the answer key)."""
-    params = plant.BoomParams()
+    params = boom.BoomParams()
     dt = 0.001
     states = [tuple(bool(v) for v in r["states"]) for r in NASIR_TABLE4]
     n_hold = int(round(hold_s / dt))
@@ -57,6 +58,7 @@ def simulate_table4_bench(out: str | Path, seed: int = 0, hold_s: float = 4.0) -
             if i % 20 == 0:
                 w.write(TOPIC_FLOW, "std_msgs/msg/Float32", {"data": float(flow[i] * (1 + 0.01 * rng.normal()))}, t)
     tail = slice(n_hold // 2, None)
-    return {"steady_states": [{"open_valves": int(sum(st)), "pwm": float(np.mean(sim["pwm"][k * n_hold:(k + 1) * n_hold][tail])),
-                               "flow_lpm": float(np.mean(flow[k * n_hold:(k + 1) * n_hold][tail]))}
+    hold = [slice(k * n_hold, (k + 1) * n_hold) for k in range(len(states))]
+    return {"steady_states": [{"open_valves": int(sum(st)), "pwm": float(np.mean(sim["pwm"][hold[k]][tail])),
+                               "flow_lpm": float(np.mean(flow[hold[k]][tail]))}
                               for k, st in enumerate(states)]}

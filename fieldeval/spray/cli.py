@@ -16,7 +16,7 @@ from .dynamics import DRAG_LAWS
 from .flight import FlightParams
 from .hits import CRITERIA
 from .metrics import DEFAULT_POINTS_PER_AREA
-from .plant import PAPER_SPACING_M, load_point_cloud, place_on_ground, prepare_cloud
+from .canopy import PAPER_SPACING_M, load_point_cloud, place_on_ground, prepare_cloud
 from .sweep import (
     PAPER_DROPLET_COUNTS,
     PAPER_HEIGHTS_M,
@@ -45,13 +45,17 @@ def _ints(text: str) -> list[int]:
 
 
 def add_subcommands(subparsers) -> None:
-    spray = subparsers.add_parser("spray", help="Monte Carlo spray deposition on a plant (Zhou 2021 Eq 8-22)")
+    spray = subparsers.add_parser("spray", help="Monte Carlo spray deposition on a plant (Zhou 2021 Eq 8-22)",
+                                  epilog="example:\n  fieldeval spray simulate --out spray/")
     sub = spray.add_subparsers(dest="spray_command", metavar="SUBCOMMAND")
     spray.set_defaults(func=lambda args: (spray.print_help(), 1)[1])
     p = sub.add_parser(
         "simulate",
         help="spray-height x droplet-count sweep: deposition rate xi and c_v (Fig 11)",
         description="Run Zhou et al. 2021's simulation experiment and print xi and c_v per height and droplet count.",
+        epilog="example:\n"
+               "  fieldeval spray simulate --out spray/                      # the paper's sweep, Fig 11-13\n"
+               "  fieldeval spray simulate --heights 0.2,0.4 --droplets 20,80 --repeats 3 --json sweep.json",
     )
     p.add_argument(
         "--heights",

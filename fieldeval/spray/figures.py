@@ -2,7 +2,8 @@
 
 Figures are built with ``matplotlib.figure.Figure`` (no pyplot state, no GUI backend) and saved
 atomically as PNG without the matplotlib version stamp, so identical data give identical files
-for a given matplotlib.
+for a given matplotlib. Each figure has its caption under the axes and a key for every mark
+(:func:`fieldeval.report.figures.finish`).
 """
 
 from __future__ import annotations
@@ -12,8 +13,11 @@ from pathlib import Path
 
 import numpy as np
 from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.ticker import MaxNLocator
 
 from ..io import atomic_write_bytes
+from ..report.figures import finish
 from .flight import PLANT, Landing
 
 
@@ -35,6 +39,15 @@ def _nan(v) -> float:
     return float("nan") if v is None else float(v)
 
 
+def _repeats(rows: list[dict]) -> str:
+    n = sorted({int(r["repeats"]) for r in rows if r.get("repeats") is not None})
+    return "/".join(map(str, n)) if n else "the"
+
+
+XI_LABEL = "deposition rate xi (fraction)"
+CV_LABEL = "coefficient of variation c_v (-)"
+
+
 def sweep_figure(rows: list[dict]) -> Figure:
     """Fig 11: (a) xi and (b) c_v against droplets per step, one line per spray height (+- 1 std)."""
     fig = Figure(figsize=(10, 4.2))
@@ -45,40 +58,55 @@ def sweep_figure(rows: list[dict]) -> Figure:
             y = np.array([_nan(r[key]) for r in rs])
             e = np.array([_nan(r.get(key + "_std")) for r in rs])
             ax.errorbar(n, y, yerr=np.nan_to_num(e), marker="o", ms=3, capsize=2, label=f"{h:.2f} m")
-    ax_xi.set(
-        xlabel="droplets per spray step", ylabel="deposition rate xi", title="(a) deposition rate (Eq 20)"
-    )
-    ax_cv.set(xlabel="droplets per spray step", ylabel="c_v", title="(b) coefficient of variation (Eq 21-22)")
+    ax_xi.set(xlabel="droplets per spray step", ylabel=XI_LABEL, title="(a) deposition rate (Eq 20)")
+    ax_cv.set(xlabel="droplets per spray step", ylabel=CV_LABEL, title="(b) coefficient of variation (Eq 21-22)")
     ax_xi.legend(title="spray height", fontsize=8)
     for ax in (ax_xi, ax_cv):
         ax.grid(alpha=0.3)
-    fig.tight_layout()
+    finish(fig, f"Zhou et al. 2021, Fig 11: deposition rate xi (Eq 20, the fraction of the sprayed mass that "
+                f"landed on the plant) and the coefficient of variation c_v of the deposit over the plant "
+                f"(Eq 21-22) against the droplets per spray step, one line per spray height; dot: "
+                f"mean, bars: +- 1 standard deviation over {_repeats(rows)} repeats (docs/metrics.md).")
     return fig
 
 
 def height_figure(rows: list[dict]) -> Figure:
-    """xi and c_v against spray height at the largest droplet count of the sweep."""
+    """xi (left axis) and c_v (right axis) against spray height at the largest droplet count of the sweep."""
     n_max = max(r["droplets"] for r in rows)
     rs = sorted((r for r in rows if r["droplets"] == n_max), key=lambda r: r["height_m"])
     h = [r["height_m"] for r in rs]
-    fig = Figure(figsize=(5.5, 4))
+    fig = Figure(figsize=(6.2, 4))
     ax = fig.subplots()
-    ax.errorbar(h, [_nan(r["deposition_rate"]) for r in rs], yerr=np.nan_to_num([_nan(r["deposition_rate_std"]) for r in rs]),
-                marker="o", capsize=2, label="deposition rate xi")  # fmt: skip
-    ax.errorbar(h, [_nan(r["cv"]) for r in rs], yerr=np.nan_to_num([_nan(r["cv_std"]) for r in rs]),
-                marker="s", capsize=2, label="c_v")  # fmt: skip
-    ax.set(xlabel="spray height (m)", ylabel="value", title=f"{n_max} droplets per step")
+    ax_cv = ax.twinx()
+    a = ax.errorbar(h, [_nan(r["deposition_rate"]) for r in rs], yerr=np.nan_to_num([_nan(r["deposition_rate_std"]) for r in rs]),
+                    marker="o", capsize=2, color="tab:blue", label="deposition rate xi (left axis)")  # fmt: skip
+    b = ax_cv.errorbar(h, [_nan(r["cv"]) for r in rs], yerr=np.nan_to_num([_nan(r["cv_std"]) for r in rs]),
+                       marker="s", capsize=2, color="tab:orange", label="c_v (right axis)")  # fmt: skip
+    ax.set(xlabel="spray height (m)", title=f"{n_max} droplets per spray step")
+    ax.set_ylabel(XI_LABEL, color="tab:blue")
+    ax_cv.set_ylabel(CV_LABEL, color="tab:orange")
+    ax.tick_params(axis="y", colors="tab:blue")
+    ax_cv.tick_params(axis="y", colors="tab:orange")
     ax.grid(alpha=0.3)
-    ax.legend()
-    fig.tight_layout()
+    ax.legend(handles=[a, b], loc="upper right", fontsize=8)
+    finish(fig, f"Deposition rate xi (Eq 20: fraction of the sprayed mass on the plant, left axis) and c_v (Eq 21-22, right axis) against the spray "
+                f"height at {n_max} droplets per step; bars: +- 1 standard deviation over {_repeats(rs)} repeats.")
     return fig
 
 
 def _scatter_deposits(ax, cloud: np.ndarray, lnd: Landing, a: int, b: int) -> None:
-    ax.scatter(cloud[:, a], cloud[:, b], s=0.3, c="0.75", rasterized=True)
+    ax.scatter(cloud[:, a], cloud[:, b], s=0.3, c="0.75", rasterized=True, label="plant point cloud")
     on = lnd.fate == PLANT
-    ax.scatter(lnd.position_m[~on, a], lnd.position_m[~on, b], s=2, c="tab:blue", label="ground")
-    ax.scatter(lnd.position_m[on, a], lnd.position_m[on, b], s=3, c="tab:red", label="plant")
+    ax.scatter(lnd.position_m[~on, a], lnd.position_m[~on, b], s=2, c="tab:blue", label="droplet on the ground")
+    ax.scatter(lnd.position_m[on, a], lnd.position_m[on, b], s=3, c="tab:red", label="droplet on the plant")
+
+
+def _key() -> tuple[list, list[str]]:
+    """The figure-wide key of the deposit scatters (marks as :func:`_scatter_deposits` draws them)."""
+    handles = [Line2D([], [], linestyle="none", marker="o", markersize=3, color="0.75"),
+               Line2D([], [], linestyle="none", marker="o", markersize=3, color="tab:blue"),
+               Line2D([], [], linestyle="none", marker="o", markersize=3, color="tab:red")]
+    return handles, ["plant point cloud", "droplet on the ground", "droplet on the plant"]
 
 
 def top_views_figure(cloud: np.ndarray, views: list[tuple[float, Landing]], droplets: int) -> Figure:
@@ -92,8 +120,9 @@ def top_views_figure(cloud: np.ndarray, views: list[tuple[float, Landing]], drop
         _scatter_deposits(ax, cloud, lnd, 0, 1)
         ax.set(title=f"h = {h:.2f} m, {droplets}/step", xlabel="x (m)", ylabel="y (m)", aspect="equal",
                xlim=(cx - half, cx + half), ylim=(cy - half, cy + half))  # fmt: skip
-    axes[0].legend(fontsize=7, loc="upper right")
-    fig.tight_layout()
+    finish(fig, f"Zhou et al. 2021, Fig 12: where the droplets of one pass landed, seen from above, for each "
+                f"spray height h ({droplets} droplets per spray step); x across the row, y along travel.",
+           legend=_key())
     return fig
 
 
@@ -103,7 +132,6 @@ def front_oblique_figure(cloud: np.ndarray, lnd: Landing, height_m: float, dropl
     ax = fig.add_subplot(1, 2, 1)
     _scatter_deposits(ax, cloud, lnd, 0, 2)
     ax.set(title=f"(a) front view, h = {height_m:.2f} m, {droplets}/step", xlabel="x (m)", ylabel="z (m)")
-    ax.legend(fontsize=7)
     ax3 = fig.add_subplot(1, 2, 2, projection="3d")
     ax3.scatter(cloud[:, 0], cloud[:, 1], cloud[:, 2], s=0.3, c="0.7", rasterized=True)
     on = lnd.fate == PLANT
@@ -111,8 +139,15 @@ def front_oblique_figure(cloud: np.ndarray, lnd: Landing, height_m: float, dropl
     ax3.scatter(p[on, 0], p[on, 1], p[on, 2], s=3, c="tab:red")
     ax3.scatter(p[~on, 0], p[~on, 1], p[~on, 2], s=1, c="tab:blue")
     ax3.view_init(elev=30, azim=-60)
-    ax3.set(title="(b) oblique view", xlabel="x (m)", ylabel="y (m)", zlabel="z (m)")
-    fig.tight_layout()
+    for axis in (ax3.xaxis, ax3.yaxis, ax3.zaxis):
+        axis.set_major_locator(MaxNLocator(4))
+    ax3.set_title("(b) oblique view")
+    ax3.set_xlabel("x (m)", labelpad=8)
+    ax3.set_ylabel("y (m)", labelpad=14)
+    ax3.set_zlabel("z (m)", labelpad=8)
+    finish(fig, f"Zhou et al. 2021, Fig 13: the deposit of one pass at h = {height_m:.2f} m with {droplets} "
+                "droplets per spray step, (a) seen from the front (x across the row, z up), (b) from an "
+                "oblique angle.", legend=_key())
     return fig
 
 
@@ -130,16 +165,15 @@ def deposit_maps_figure(
     on = lnd.fate == PLANT
     fig = Figure(figsize=(10, 4.4))
     axes = fig.subplots(1, 2)
-    for ax, mask, title in ((axes[0], ~on, "(a) ground"), (axes[1], on, "(b) plant (top view)")):
+    for ax, mask, title in ((axes[0], ~on, "(a) on the ground"), (axes[1], on, "(b) on the plant (top view)")):
         grid = deposit_map_kg(lnd.position_m[mask, :2], lnd.mass_kg[mask], xe, ye) * 1e6
         im = ax.pcolormesh(xe, ye, np.ma.masked_equal(grid, 0.0), cmap="viridis", shading="flat")
-        ax.set(
-            title=f"{title}, h = {height_m:.2f} m, {droplets}/step",
-            xlabel="x (m)",
-            ylabel="y (m)",
-            aspect="equal",
-        )
+        ax.set(title=title, xlabel="x (m)", ylabel="y (m)", aspect="equal")
         fig.colorbar(im, ax=ax, label=f"deposit per {cell_m * 1000:.0f} mm cell (mg)")
     axes[1].scatter(cloud[:, 0], cloud[:, 1], s=0.1, c="0.6", alpha=0.3, rasterized=True)
-    fig.tight_layout()
+    handles = [Line2D([], [], linestyle="none", marker="o", markersize=3, color="0.6", alpha=0.5)]
+    finish(fig, f"Deposit maps of one pass at h = {height_m:.2f} m with {droplets} droplets per spray step: "
+                f"sprayed mass per {cell_m * 1000:.0f} mm x {cell_m * 1000:.0f} mm cell seen from above, "
+                "(a) on the ground, (b) on the plant; white: no deposit.",
+           legend=(handles, ["plant point cloud (b)"]))
     return fig

@@ -9,7 +9,7 @@ target areas; area j is a block of ``n_cv`` consecutive points of the plant clou
 sample standard deviation (ddof = 1; the paper does not say which). Eq 22's index range
 ``(j-1) n_cv .. j n_cv`` counts the boundary point twice; here the blocks partition the cloud
 (np.array_split into ``round(N / n_cv)`` blocks of nearly equal size). Blocks are meaningful
-areas only if consecutive points are neighbours: ``plant.prepare_cloud`` orders clouds so.
+areas only if consecutive points are neighbours: ``canopy.prepare_cloud`` orders clouds so.
 """
 
 from __future__ import annotations

@@ -5,9 +5,9 @@ A nozzle at height h passes over the plant at ``speed_m_s`` for ``duration_s``; 
 repeated R times with independent draws; xi (Eq 20) and c_v (Eq 21-22) are averaged over the
 repeats. The paper: h = 0.1 .. 0.5 m, n = 5 .. 100, R = 10, 1 m/s, 0.15 s, 0.01 s steps.
 
-That full sweep is the default (``PAPER_*``) and takes a few seconds on one core, e.g.
-``fieldeval spray simulate --out reports/spray`` or, from Python,
-``run_sweep(PAPER_HEIGHTS_M, PAPER_DROPLET_COUNTS, PAPER_REPEATS)``.
+That full sweep is the default of :class:`SweepSpec` (``PAPER_*``) and takes a few seconds on
+one core, e.g. ``fieldeval spray simulate --out reports/spray`` or, from Python,
+``run(SweepSpec())``; ``write_outputs`` writes its CSV and figures.
 
 Seeding: repeat r of setting (h, n) draws from ``default_rng([seed, round(h / 1 um), n, r])``,
 so a row does not depend on which other heights or counts were run with it.
@@ -15,17 +15,18 @@ so a row does not depend on which other heights or counts were run with it.
 
 from __future__ import annotations
 
-from dataclasses import asdict
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import FieldevalError
+from .canopy import PAPER_SPACING_M, default_cabbage
 from .droplets import SourceParams, emit
 from .flight import FlightParams, Landing, fly
 from .hits import CloudIndex, build_index
 from .metrics import DEFAULT_POINTS_PER_AREA, deposition_cv, deposition_rate
-from .plant import PAPER_SPACING_M, default_cabbage
 
 PAPER_HEIGHTS_M = (0.1, 0.2, 0.3, 0.4, 0.5)
 PAPER_DROPLET_COUNTS = (5, 10, 20, 30, 50, 80, 100)
@@ -73,21 +74,73 @@ def release(
     return tuple(np.concatenate(x) for x in zip(*parts))  # type: ignore[return-value]
 
 
-def _check(heights_m, droplet_counts, repeats, speed_m_s, seed) -> None:
-    if len(heights_m) == 0 or len(droplet_counts) == 0:
-        raise FieldevalError("spray sweep needs at least one height and one droplet count")
-    for h in heights_m:
-        if not (np.isfinite(h) and h > 0):
-            raise FieldevalError(f"spray height must be > 0 m above the ground, got {h}")
-    for n in droplet_counts:
-        if int(n) != n or n < 1:
-            raise FieldevalError(f"droplets per spray step must be a positive integer, got {n}")
-    if int(repeats) != repeats or repeats < 1:
-        raise FieldevalError(f"repeats must be a positive integer, got {repeats}")
-    if not (np.isfinite(speed_m_s) and speed_m_s >= 0):
-        raise FieldevalError(f"nozzle speed must be >= 0 m/s, got {speed_m_s}")
-    if int(seed) != seed or seed < 0:
-        raise FieldevalError(f"seed must be a non-negative integer, got {seed}")
+@dataclass(frozen=True)
+class SweepSpec:
+    """The settings of one spray-height sweep (module doc): the (h, n) grid and its repeats, the
+    nozzle's pass (speed, spray time, spray step), the seed, the droplet source and flight
+    models, the plant cloud's point spacing d_s (None: the cloud's own, or 2 mm for the
+    procedural cabbage) and the cloud points per c_v target area (n_cv, Eq 22)."""
+
+    heights_m: Sequence[float] = PAPER_HEIGHTS_M
+    droplet_counts: Sequence[int] = PAPER_DROPLET_COUNTS
+    repeats: int = PAPER_REPEATS
+    speed_m_s: float = 1.0
+    duration_s: float = 0.15
+    step_s: float = 0.01
+    seed: int = 0
+    source: SourceParams = field(default_factory=SourceParams)
+    flight: FlightParams = field(default_factory=FlightParams)
+    spacing_m: float | None = None
+    points_per_area: int = DEFAULT_POINTS_PER_AREA
+
+    def validate(self) -> None:
+        """FieldevalError naming the first setting that cannot be swept."""
+        if len(self.heights_m) == 0 or len(self.droplet_counts) == 0:
+            raise FieldevalError("spray sweep needs at least one height and one droplet count")
+        for h in self.heights_m:
+            if not (np.isfinite(h) and h > 0):
+                raise FieldevalError(f"spray height must be > 0 m above the ground, got {h}")
+        for n in self.droplet_counts:
+            if int(n) != n or n < 1:
+                raise FieldevalError(f"droplets per spray step must be a positive integer, got {n}")
+        if int(self.repeats) != self.repeats or self.repeats < 1:
+            raise FieldevalError(f"repeats must be a positive integer, got {self.repeats}")
+        if not (np.isfinite(self.speed_m_s) and self.speed_m_s >= 0):
+            raise FieldevalError(f"nozzle speed must be >= 0 m/s, got {self.speed_m_s}")
+        if int(self.seed) != self.seed or self.seed < 0:
+            raise FieldevalError(f"seed must be a non-negative integer, got {self.seed}")
+        self.source.validate()
+        self.flight.validate()
+
+    @property
+    def steps(self) -> int:
+        """Spray steps p per pass."""
+        return spray_steps(self.duration_s, self.step_s)
+
+    def nozzles_m(self, height_m: float, center_xy_m: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
+        """Nozzle position at each spray step of a pass at ``height_m`` (:func:`nozzle_positions_m`)."""
+        return nozzle_positions_m(height_m, self.speed_m_s, self.duration_s, self.step_s, center_xy_m)
+
+    def parameters(self, plant: str = "procedural cabbage") -> dict:
+        """The ``parameters`` record written next to the rows (JSON-ready)."""
+        src = {k: v for k, v in asdict(self.source).items() if k not in ("stain_directions", "stain_diameters_m")}
+        if self.source.stain_directions is not None:
+            src["stain_count"] = int(len(self.source.stain_directions))
+        return {
+            "heights_m": [float(h) for h in self.heights_m],
+            "droplet_counts": [int(n) for n in self.droplet_counts],
+            "repeats": int(self.repeats),
+            "speed_m_s": float(self.speed_m_s),
+            "duration_s": float(self.duration_s),
+            "step_s": float(self.step_s),
+            "steps": self.steps,
+            "seed": int(self.seed),
+            "plant": plant,
+            "spacing_m": self.spacing_m,
+            "points_per_area": int(self.points_per_area),
+            "source": src,
+            "flight": asdict(self.flight),
+        }
 
 
 def _index_for(plant: np.ndarray | CloudIndex | None, spacing_m: float | None) -> CloudIndex:
@@ -100,120 +153,101 @@ def _index_for(plant: np.ndarray | CloudIndex | None, spacing_m: float | None) -
     return build_index(np.asarray(plant, dtype=float), spacing_m=spacing_m)
 
 
+def _pass_rng(seed: int, height_m: float, droplets: int, repeat: int) -> np.random.Generator:
+    """The generator of repeat ``repeat`` of setting (h, n) (module doc, "Seeding")."""
+    return np.random.default_rng([int(seed), int(round(height_m * 1e6)), int(droplets), repeat])
+
+
 def simulate_pass(
     index: CloudIndex | None,
     height_m: float,
     droplets_per_step: int,
     rng: np.random.Generator,
-    *,
-    speed_m_s: float = 1.0,
-    duration_s: float = 0.15,
-    step_s: float = 0.01,
+    spec: SweepSpec = SweepSpec(),
     center_xy_m: tuple[float, float] = (0.0, 0.0),
-    source: SourceParams = SourceParams(),
-    flight: FlightParams = FlightParams(),
 ) -> Landing:
-    """One nozzle pass over the plant (``index``; None = bare ground): where every droplet ended."""
-    nozzles = nozzle_positions_m(height_m, speed_m_s, duration_s, step_s, center_xy_m)
-    pos, vel, diam = release(nozzles, droplets_per_step, rng, source, speed_m_s)
-    return fly(pos, vel, diam, index, flight)
+    """One nozzle pass of ``spec`` over the plant (``index``; None = bare ground): where every droplet ended."""
+    nozzles = spec.nozzles_m(height_m, center_xy_m)
+    pos, vel, diam = release(nozzles, droplets_per_step, rng, spec.source, spec.speed_m_s)
+    return fly(pos, vel, diam, index, spec.flight)
 
 
-def run_sweep(
-    heights_m,
-    droplet_counts,
-    repeats: int,
-    speed_m_s: float = 1.0,
-    duration_s: float = 0.15,
-    step_s: float = 0.01,
-    seed: int = 0,
-    plant: np.ndarray | CloudIndex | None = None,
-    *,
-    source: SourceParams = SourceParams(),
-    flight: FlightParams = FlightParams(),
-    spacing_m: float | None = None,
-    points_per_area: int = DEFAULT_POINTS_PER_AREA,
-) -> list[dict]:
-    """xi and c_v for every (height, droplets per step), mean and sample std over ``repeats``.
+def run(spec: SweepSpec, plant: np.ndarray | CloudIndex | None = None) -> list[dict]:
+    """xi and c_v for every (height, droplets per step) of ``spec``, mean and sample std over
+    its repeats.
 
-    ``plant``: a prepared cloud (N, 3) (see ``plant.prepare_cloud``; its hit radius follows from
-    ``spacing_m``, else from its median point spacing), a ``CloudIndex``, or None for the
-    procedural cabbage at 2 mm. The nozzle passes over the origin (x = 0, y from
+    ``plant``: a prepared cloud (N, 3) (see ``canopy.prepare_cloud``; its hit radius follows
+    from ``spec.spacing_m``, else from its median point spacing), a ``CloudIndex``, or None for
+    the procedural cabbage at 2 mm. The nozzle passes over the origin (x = 0, y from
     -speed * duration / 2 to +speed * duration / 2): centre the plant there
-    (``plant.place_on_ground``). Rows are sorted by height, then droplet count.
+    (``canopy.place_on_ground``). Rows are sorted by height, then droplet count.
     """
-    _check(heights_m, droplet_counts, repeats, speed_m_s, seed)
-    source.validate()
-    flight.validate()
-    index = _index_for(plant, spacing_m)
-    p = spray_steps(duration_s, step_s)
-    heights = sorted({float(h) for h in heights_m})
-    counts = sorted({int(n) for n in droplet_counts})
-    # all passes are independent: release them all, fly them together, split afterwards
-    pos, vel, diam, group = [], [], [], []
-    keys = [(h, n, r) for h in heights for n in counts for r in range(int(repeats))]
-    for g, (h, n, r) in enumerate(keys):
-        rng = np.random.default_rng([int(seed), int(round(h * 1e6)), n, r])
-        nozzles = nozzle_positions_m(h, speed_m_s, duration_s, step_s)
-        a, b, c = release(nozzles, n, rng, source, speed_m_s)
-        pos.append(a), vel.append(b), diam.append(c), group.append(np.full(len(c), g))
-    landing = fly(np.concatenate(pos), np.concatenate(vel), np.concatenate(diam), index, flight)
-    group = np.concatenate(group)
-    bounds = np.searchsorted(group, np.arange(len(keys) + 1))
+    spec.validate()
+    index = _index_for(plant, spec.spacing_m)
+    p = spec.steps
+    heights = sorted({float(h) for h in spec.heights_m})
+    counts = sorted({int(n) for n in spec.droplet_counts})
+    keys = [(h, n, r) for h in heights for n in counts for r in range(int(spec.repeats))]
+    landing, bounds = _fly_all(spec, index, keys)
     n_pts = len(index.points_m)
     results: dict[tuple[float, int], list[tuple[float, float]]] = {}
     for g, (h, n, _r) in enumerate(keys):
         sl = slice(bounds[g], bounds[g + 1])
         m, pt = landing.mass_kg[sl], landing.point_index[sl]
         xi = deposition_rate(m, pt >= 0)
-        cv = deposition_cv(pt, m, n_pts, points_per_area)
+        cv = deposition_cv(pt, m, n_pts, spec.points_per_area)
         results.setdefault((h, n), []).append((xi, cv))
-    rows = []
-    for (h, n), vals in results.items():
-        xi = np.array([v[0] for v in vals])
-        cv = np.array([v[1] for v in vals])
-        cv_ok = cv[np.isfinite(cv)]
-        rows.append(
-            {
-                "height_m": h,
-                "droplets": n,
-                "steps": p,
-                "repeats": len(vals),
-                "deposition_rate": float(xi.mean()),
-                "deposition_rate_std": float(xi.std(ddof=1)) if len(xi) > 1 else float("nan"),
-                "cv": float(cv_ok.mean()) if cv_ok.size else float("nan"),
-                "cv_std": float(cv_ok.std(ddof=1)) if cv_ok.size > 1 else float("nan"),
-                "cv_repeats": int(cv_ok.size),
-            }
-        )
-    return rows
+    return [_row(h, n, p, vals) for (h, n), vals in results.items()]
 
 
-def sweep_parameters(
-    heights_m, droplet_counts, repeats, speed_m_s, duration_s, step_s, seed, *,
-    source: SourceParams = SourceParams(), flight: FlightParams = FlightParams(),
-    plant: str = "procedural cabbage", spacing_m: float | None = None,
-    points_per_area: int = DEFAULT_POINTS_PER_AREA,
-) -> dict:  # fmt: skip
-    """The ``parameters`` record written next to the rows (JSON-ready)."""
-    src = {k: v for k, v in asdict(source).items() if k not in ("stain_directions", "stain_diameters_m")}
-    if source.stain_directions is not None:
-        src["stain_count"] = int(len(source.stain_directions))
+def _fly_all(spec: SweepSpec, index: CloudIndex, keys: list[tuple[float, int, int]]) -> tuple[Landing, np.ndarray]:
+    """All passes are independent: release them all, fly them together; the landing and the
+    bounds of pass g's droplets in it (``bounds[g]:bounds[g + 1]``)."""
+    pos, vel, diam, group = [], [], [], []
+    for g, (h, n, r) in enumerate(keys):
+        a, b, c = release(spec.nozzles_m(h), n, _pass_rng(spec.seed, h, n, r), spec.source, spec.speed_m_s)
+        pos.append(a), vel.append(b), diam.append(c), group.append(np.full(len(c), g))
+    landing = fly(np.concatenate(pos), np.concatenate(vel), np.concatenate(diam), index, spec.flight)
+    return landing, np.searchsorted(np.concatenate(group), np.arange(len(keys) + 1))
+
+
+def _row(h: float, n: int, steps: int, vals: list[tuple[float, float]]) -> dict:
+    """One output row (``ROW_FIELDS``) from the (xi, c_v) of the repeats of setting (h, n)."""
+    xi = np.array([v[0] for v in vals])
+    cv = np.array([v[1] for v in vals])
+    cv_ok = cv[np.isfinite(cv)]
     return {
-        "heights_m": [float(h) for h in heights_m],
-        "droplet_counts": [int(n) for n in droplet_counts],
-        "repeats": int(repeats),
-        "speed_m_s": float(speed_m_s),
-        "duration_s": float(duration_s),
-        "step_s": float(step_s),
-        "steps": spray_steps(duration_s, step_s),
-        "seed": int(seed),
-        "plant": plant,
-        "spacing_m": spacing_m,
-        "points_per_area": int(points_per_area),
-        "source": src,
-        "flight": asdict(flight),
+        "height_m": h,
+        "droplets": n,
+        "steps": steps,
+        "repeats": len(vals),
+        "deposition_rate": float(xi.mean()),
+        "deposition_rate_std": float(xi.std(ddof=1)) if len(xi) > 1 else float("nan"),
+        "cv": float(cv_ok.mean()) if cv_ok.size else float("nan"),
+        "cv_std": float(cv_ok.std(ddof=1)) if cv_ok.size > 1 else float("nan"),
+        "cv_repeats": int(cv_ok.size),
     }
+
+
+def run_sweep(heights_m, droplet_counts, repeats: int, speed_m_s: float = 1.0, duration_s: float = 0.15,
+              step_s: float = 0.01, seed: int = 0, plant: np.ndarray | CloudIndex | None = None, *,
+              source: SourceParams = SourceParams(), flight: FlightParams = FlightParams(),
+              spacing_m: float | None = None, points_per_area: int = DEFAULT_POINTS_PER_AREA) -> list[dict]:
+    """:func:`run` of the :class:`SweepSpec` of these settings (the keyword form that
+    ``fieldeval spray simulate`` and ``fieldeval tables`` call)."""
+    spec = SweepSpec(heights_m, droplet_counts, repeats, speed_m_s, duration_s, step_s, seed, source, flight,
+                     spacing_m, points_per_area)
+    return run(spec, plant)
+
+
+def sweep_parameters(heights_m, droplet_counts, repeats, speed_m_s, duration_s, step_s, seed, *,
+                     source: SourceParams = SourceParams(), flight: FlightParams = FlightParams(),
+                     plant: str = "procedural cabbage", spacing_m: float | None = None,
+                     points_per_area: int = DEFAULT_POINTS_PER_AREA) -> dict:
+    """:meth:`SweepSpec.parameters` of these settings (keyword form, as :func:`run_sweep`)."""
+    spec = SweepSpec(heights_m, droplet_counts, repeats, speed_m_s, duration_s, step_s, seed, source, flight,
+                     spacing_m, points_per_area)
+    return spec.parameters(plant)
 
 
 def _csv_cell(v) -> str:
@@ -222,20 +256,8 @@ def _csv_cell(v) -> str:
     return repr(float(v)) if isinstance(v, float) else str(v)
 
 
-def write_sweep_outputs(
-    rows: list[dict],
-    out_dir: str | Path,
-    *,
-    seed: int = 0,
-    plant: np.ndarray | CloudIndex | None = None,
-    spacing_m: float | None = None,
-    speed_m_s: float = 1.0,
-    duration_s: float = 0.15,
-    step_s: float = 0.01,
-    source: SourceParams = SourceParams(),
-    flight: FlightParams = FlightParams(),
-    view_droplets: int = 80,
-) -> dict[str, Path]:
+def write_outputs(rows: list[dict], out_dir: str | Path, spec: SweepSpec = SweepSpec(),
+                  plant: np.ndarray | CloudIndex | None = None, view_droplets: int = 80) -> dict[str, Path]:
     """CSV of the rows and Fig 11-13-style figures in ``out_dir``; returns name -> path.
 
     Fig 11: xi and c_v against droplet count per height (``fig11_sweep.png``) and against
@@ -243,7 +265,8 @@ def write_sweep_outputs(
     ``view_droplets`` droplets per step (``fig12_top_views.png``). Fig 13: front and oblique
     views at 0.2 m, or the swept height nearest to it (``fig13_views.png``), and that pass's
     deposit maps on the ground and on the plant (``deposit_maps.png``). The passes for the
-    views are re-simulated (same seeding as the sweep's first repeat).
+    views are re-simulated with ``spec``'s pass, source, flight and seed (same seeding as the
+    sweep's first repeat).
     """
     from ..io import atomic_write_text
     from . import figures
@@ -257,21 +280,15 @@ def write_sweep_outputs(
     paths["csv"] = atomic_write_text(out / "spray_sweep.csv", "\n".join(lines) + "\n")
     paths["fig11_sweep"] = figures.save(figures.sweep_figure(rows), out / "fig11_sweep.png")
     paths["fig11_height"] = figures.save(figures.height_figure(rows), out / "fig11_height.png")
-    index = _index_for(plant, spacing_m)
+    index = _index_for(plant, spec.spacing_m)
     heights = sorted({float(r["height_m"]) for r in rows})
-    views = []
-    for h in heights[:4]:
-        rng = np.random.default_rng([int(seed), int(round(h * 1e6)), int(view_droplets), 0])
-        lnd = simulate_pass(index, h, view_droplets, rng, speed_m_s=speed_m_s, duration_s=duration_s,
-                            step_s=step_s, source=source, flight=flight)  # fmt: skip
-        views.append((h, lnd))
+    views = [(h, simulate_pass(index, h, view_droplets, _pass_rng(spec.seed, h, view_droplets, 0), spec))
+             for h in heights[:4]]
     paths["fig12_top_views"] = figures.save(
         figures.top_views_figure(index.points_m, views, view_droplets), out / "fig12_top_views.png"
     )
     h13 = min(heights, key=lambda h: (abs(h - 0.2), h))
-    rng = np.random.default_rng([int(seed), int(round(h13 * 1e6)), int(view_droplets), 0])
-    lnd = simulate_pass(index, h13, view_droplets, rng, speed_m_s=speed_m_s, duration_s=duration_s,
-                        step_s=step_s, source=source, flight=flight)  # fmt: skip
+    lnd = simulate_pass(index, h13, view_droplets, _pass_rng(spec.seed, h13, view_droplets, 0), spec)
     paths["fig13_views"] = figures.save(
         figures.front_oblique_figure(index.points_m, lnd, h13, view_droplets), out / "fig13_views.png"
     )
@@ -279,3 +296,15 @@ def write_sweep_outputs(
         figures.deposit_maps_figure(index.points_m, lnd, h13, view_droplets), out / "deposit_maps.png"
     )
     return paths
+
+
+def write_sweep_outputs(rows: list[dict], out_dir: str | Path, *, seed: int = 0,
+                        plant: np.ndarray | CloudIndex | None = None, spacing_m: float | None = None,
+                        speed_m_s: float = 1.0, duration_s: float = 0.15, step_s: float = 0.01,
+                        source: SourceParams = SourceParams(), flight: FlightParams = FlightParams(),
+                        view_droplets: int = 80) -> dict[str, Path]:
+    """:func:`write_outputs` with the :class:`SweepSpec` of these settings (keyword form, as
+    :func:`run_sweep`)."""
+    spec = SweepSpec(speed_m_s=speed_m_s, duration_s=duration_s, step_s=step_s, seed=seed, source=source,
+                     flight=flight, spacing_m=spacing_m)
+    return write_outputs(rows, out_dir, spec, plant, view_droplets)

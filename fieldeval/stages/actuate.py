@@ -20,8 +20,7 @@ import pandas as pd
 
 from ..hydraulics.replay import grid_points
 from ..pipeline import stage
-
-NS = 1_000_000_000
+from ..units import NS
 
 
 def valve_events(intervals: pd.DataFrame, p: dict) -> pd.DataFrame:

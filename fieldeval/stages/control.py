@@ -16,11 +16,9 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from ..hydraulics import plant, replay
-from ..sim.hydraulics import with_relief
+from ..hydraulics import boom, replay
 from ..pipeline import stage
-
-NS = 1_000_000_000
+from ..units import NS
 
 
 def intervals_to_states(intervals: pd.DataFrame, n_nozzles: int) -> pd.DataFrame:
@@ -37,12 +35,12 @@ def intervals_to_states(intervals: pd.DataFrame, n_nozzles: int) -> pd.DataFrame
     return pd.DataFrame(table)
 
 
-def boom_params(cfg: dict) -> plant.BoomParams:
+def boom_params(cfg: dict) -> boom.BoomParams:
     act, c = cfg["actuate"], cfg["control"]
-    params = plant.params_for_rig(cfg["_n_nozzles"], act["nozzle_flow_lpm"], act["nominal_pressure_pa"]).with_(
+    params = boom.params_for_rig(cfg["_n_nozzles"], act["nozzle_flow_lpm"], act["nominal_pressure_pa"]).with_(
         valve_latency_s=act["command_latency_s"], valve_open_s=act["valve_open_s"], valve_close_s=act["valve_close_s"])
     if "relief_crack_frac" in c:
-        params = with_relief(params, act["nominal_pressure_pa"], c["relief_crack_frac"], c["relief_nozzles"])
+        params = boom.with_relief(params, act["nominal_pressure_pa"], c["relief_crack_frac"], c["relief_nozzles"])
     return params
 
 

@@ -32,7 +32,7 @@ def deposition(footprint: dict, read: dict, localize: dict, cfg) -> dict:
         return {"metrics": {"available": False, "reason": "[deposition].enabled = false"}}
     if "gt_plants" not in read:
         return {"metrics": {"available": False, "reason": "needs ground-truth plant extents (role gt_plants)"}}
-    from ..spray.stage import deposition_for_events
+    from ..spray.event_deposition import deposition_for_events
 
     events = pair_bands_with_plants(footprint["bands"], read["gt_plants"])
     odo = localize["odometry"]

@@ -33,7 +33,7 @@ from tqdm import tqdm
 
 from .. import geometry
 from ..errors import FieldevalError
-from ..logs import roles
+from ..logs import images, roles, signals
 from ..pipeline import stage
 
 Detector = Callable[[np.ndarray], np.ndarray]
@@ -49,7 +49,7 @@ _REDUCED = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_RE
 MAX_SIDE_PX = 8192
 MAX_PIXELS = 40_000_000
 
-FRAME_STATUSES = ("ok", "undecodable", "oversized") + tuple(roles.REASONS[1:])   # + unusable stamps
+FRAME_STATUSES = ("ok", "undecodable", "oversized") + tuple(signals.REASONS[1:])   # + unusable stamps
 
 
 # --------------------------------------------------------------------------------------
@@ -287,10 +287,22 @@ def ground_model(cfg: dict, camera_info: dict | None, reduction: int) -> ToGroun
     return to_ground
 
 
+def detector_ground(cfg: dict, camera_info: dict | None, reduction: int) -> ToGround | None:
+    """The camera model for the classical detectors: ``exg-otsu`` needs it (no intrinsics is
+    an error); ``exg-improved`` uses it where there are intrinsics (else its pixel sizes are
+    taken as given); None for the others."""
+    if cfg["detect"]["detector"] == "exg-otsu":
+        return ground_model(cfg, camera_info, reduction)
+    if cfg["detect"]["detector"] == "exg-improved" and (camera_info or "camera_matrix" in cfg["rig"]):
+        return ground_model(cfg, camera_info, reduction)
+    return None
+
+
 def make_detector(params: dict, scale: float = 1.0, to_ground: ToGround | None = None) -> Detector:
     """The detector named by ``[detect].detector``; pixel thresholds are given at full
     resolution and scaled by ``scale`` (decode reduction). ``exg-otsu`` needs ``to_ground``
-    (:func:`ground_model`, or :func:`flat_ground` for an image without a camera model)."""
+    (:func:`ground_model`, or :func:`flat_ground` for an image without a camera model);
+    ``exg-improved`` converts its built-in sizes to the ground scale of ``to_ground`` if given."""
     if params["detector"] == "exg-otsu":
         if to_ground is None:
             raise FieldevalError("[detect].detector = 'exg-otsu' merges boxes by ground distance and needs a "
@@ -301,8 +313,11 @@ def make_detector(params: dict, scale: float = 1.0, to_ground: ToGround | None =
                                  merge_distance_m=params["merge_distance_m"],
                                  merge_min_fill=params["merge_min_fill"], to_ground=to_ground)
     if params["detector"] == "exg-improved":
-        from ..detection.classical import exg_improved_detector, params_from
+        # with the camera model, the built-in sizes follow the ground scale (classical.params_from)
+        from ..detection.classical import exg_improved_detector, ground_scaled_detector, params_from
 
+        if to_ground is not None:
+            return ground_scaled_detector(params, to_ground, scale)
         return exg_improved_detector(**params_from(params, scale))
     if params["detector"] == "cnn":
         # the network letterboxes whatever it is given: no pixel thresholds to scale
@@ -357,7 +372,7 @@ def png_size(data: bytes) -> tuple[int, int] | None:
     return int(w), int(h)
 
 
-def frame_size(frame: roles.Frame) -> tuple[int, int] | None:
+def frame_size(frame: images.Frame) -> tuple[int, int] | None:
     """(width, height) of a frame from its header (raw images: the array), None if unknown."""
     if isinstance(frame.data, np.ndarray):
         return int(frame.data.shape[1]), int(frame.data.shape[0])
@@ -380,7 +395,7 @@ def reduction_for_width(width_px: int, params: dict) -> int:
     return max([k for k in (1, 2, 4, 8) if width_px / k >= params["detect_width_px"]] or [1])
 
 
-def decode_frame(frame: roles.Frame, reduction: int) -> np.ndarray | None:
+def decode_frame(frame: images.Frame, reduction: int) -> np.ndarray | None:
     """BGR image of a frame, decoded at 1/reduction size (DCT-domain for JPEG); None if
     undecodable (OpenCV errors included)."""
     try:
@@ -399,7 +414,7 @@ def decode_frame(frame: roles.Frame, reduction: int) -> np.ndarray | None:
     return img
 
 
-def decode_reduction_for(frame: roles.Frame | None, params: dict) -> int:
+def decode_reduction_for(frame: images.Frame | None, params: dict) -> int:
     """The decode reduction of one frame, from the size in its own header (1 if unknown)."""
     size = frame_size(frame) if frame is not None else None
     return reduction_for_width(size[0], params) if size else reduction_for_width(0, params)
@@ -421,7 +436,8 @@ def detect(read, log, cfg) -> dict:
     detectors: dict[int, Detector] = {}
     frame_rows, det_rows = [], []
     total = log.topics()[topic].message_count
-    frames = roles.iter_frames(log, topic, check_stamps=True)
+    frames = images.iter_frames(log, topic, check_stamps=True)
+    watch = None      # a sim-only CNN meeting real photos: one warning line (detection.detectors.DomainWatch)
     for frame in tqdm(frames, total=total, unit="frame", desc="detect", leave=False, disable=not sys.stderr.isatty()):
         if frame.stamp_problem:   # counted in data_quality.frames.skipped and signal_checks
             frame_rows.append((frame.index, frame.stamp_ns, frame.log_time_ns, 0, 0, frame.stamp_problem, 0))
@@ -436,18 +452,25 @@ def detect(read, log, cfg) -> dict:
             frame_rows.append((frame.index, frame.stamp_ns, frame.log_time_ns, 0, 0, "undecodable", 0))
             continue
         if reduction not in detectors:
-            to_ground = ground_model(cfg, _camera_info(read), reduction) if params["detector"] == "exg-otsu" else None
+            to_ground = detector_ground(cfg, _camera_info(read), reduction)
             detectors[reduction] = make_detector(params, 1.0 / reduction, to_ground)
         try:
             boxes = detectors[reduction](img)
         except cv2.error:
             frame_rows.append((frame.index, frame.stamp_ns, frame.log_time_ns, 0, 0, "undecodable", 0))
             continue
+        if params["detector"] == "cnn":
+            if watch is None:
+                from ..detection.detectors import DomainWatch
+                watch = DomainWatch(detectors[reduction], f"log {log.path}")
+            watch.see(img, len(boxes))
         h, w = img.shape[:2]
         frame_rows.append((frame.index, frame.stamp_ns, frame.log_time_ns, w * reduction, h * reduction, "ok", len(boxes)))
         for b in boxes:
             x0, y0, x1, y1 = (float(c) * reduction - 0.5 for c in b[:4])
             det_rows.append((frame.index, frame.stamp_ns, x0, y0, x1, y1, float(b[4])))
+    if watch is not None:
+        watch.finish()
     frames_df = pd.DataFrame(frame_rows, columns=["frame_index", "stamp_ns", "log_time_ns", "width_px",
                                                   "height_px", "status", "n_detections"])
     frames_df = frames_df.astype({"frame_index": "int64", "stamp_ns": "int64", "log_time_ns": "int64",

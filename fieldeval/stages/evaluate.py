@@ -12,12 +12,11 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from ..evaluation import agreement, coverage, deviation, detection, stats
+from ..evaluation import agreement, coverage, detection, deviation, stats
 from ..pipeline import stage
+from ..units import NS
 from .actuate import event_volume_l
 from .footprint import boom_track
-
-NS = 1_000_000_000
 
 
 def _unavailable(reason: str) -> dict:

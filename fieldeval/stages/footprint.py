@@ -13,8 +13,7 @@ import numpy as np
 import pandas as pd
 
 from ..pipeline import stage
-
-NS = 1_000_000_000
+from ..units import NS
 
 
 def bands(events: pd.DataFrame, pose_t_ns: np.ndarray, pose_y_m: np.ndarray, pose_z_m: np.ndarray,

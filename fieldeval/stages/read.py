@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import pandas as pd
 
-from ..logs import roles
+from ..logs import images, roles, signals
+from ..logs.ground_truth import read_gt_boxes, read_gt_plants, read_gt_stains
 from ..pipeline import stage
 
 
@@ -39,8 +40,9 @@ def read(log, cfg) -> dict:
 
     Required roles: wheels. Optional roles come back as empty tables; ``roles_found``
     says which were present: a topic the log declares but holds no message on counts as
-    absent (an empty stains topic is no survey saying that nothing was sprayed). Samples the readers drop (non-finite or implausible values,
-    stamps outside the log or not increasing; see fieldeval.logs.roles) are counted in
+    absent (an empty stains topic is no survey saying that nothing was sprayed). Samples the
+    readers drop (non-finite or implausible values, stamps outside the log or not increasing;
+    see fieldeval.logs.signals) are counted in
     ``signal_checks`` = ``{topic: {reason: count}}``, frames with an unusable capture stamp
     included; empty when nothing was dropped. The recorded valve commands must carry one
     state per nozzle of ``[rig].nozzle_x_m``.
@@ -48,25 +50,25 @@ def read(log, cfg) -> dict:
     topics = cfg["topics"]
     held = log.topics()
     present = {r: t if t and held[t].message_count > 0 else None for r, t in roles.resolve_roles(log, topics).items()}
-    checks: roles.SignalChecks = {}
+    checks: signals.SignalChecks = {}
     out: dict = {"roles_found": {r: t is not None for r, t in sorted(present.items())}}
     roles.require(log, topics, "wheels")
-    out["wheels"] = roles.read_wheels(log, topics["wheels"], cfg["rig"]["wheel_joints"], checks=checks)
-    checked = {"pressure": roles.read_pressure, "pump": roles.read_pump, "gt_pose": roles.read_gt_pose}
+    out["wheels"] = signals.read_wheels(log, topics["wheels"], cfg["rig"]["wheel_joints"], checks=checks)
+    checked = {"pressure": signals.read_pressure, "pump": signals.read_pump, "gt_pose": signals.read_gt_pose}
     for role, reader in checked.items():
         if present.get(role):
             out[role] = reader(log, topics[role], checks=checks)
     if present.get("valves"):
-        out["valves"] = roles.read_valves(log, topics["valves"], checks=checks, n_nozzles=cfg["_n_nozzles"])
-    ground_truth = {"gt_plants": roles.read_gt_plants, "gt_boxes": roles.read_gt_boxes,
-                    "gt_stains": roles.read_gt_stains}
+        out["valves"] = signals.read_valves(log, topics["valves"], checks=checks, n_nozzles=cfg["_n_nozzles"])
+    ground_truth = {"gt_plants": read_gt_plants, "gt_boxes": read_gt_boxes,
+                    "gt_stains": read_gt_stains}
     for role, reader in ground_truth.items():
         if present.get(role):
             out[role] = reader(log, topics[role])
     if present.get("camera_info"):
-        out["camera_info"] = roles.read_camera_info(log, topics["camera_info"])
+        out["camera_info"] = signals.read_camera_info(log, topics["camera_info"])
     if present.get("frames"):
-        roles.frame_stamp_problems(log, topics["frames"], checks=checks)
+        images.frame_stamp_problems(log, topics["frames"], checks=checks)
     if "valves" in out:
         out["recorded_intervals"] = valve_intervals(out["valves"], cfg["_n_nozzles"], int(log.end_ns or 0))
     out["topic_stats"] = roles.topic_stats(log, sorted(t for t in present.values() if t))

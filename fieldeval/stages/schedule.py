@@ -33,9 +33,9 @@ import numpy as np
 import pandas as pd
 
 from ..pipeline import stage
+from ..units import NS
 from .localize import distance_at, speed_at
 
-NS = 1_000_000_000
 #: Below this encoder speed (m/s) a delay (Zhou Eq 6) is no timing: the vehicle stands still.
 MIN_TIMING_SPEED_M_S = 0.01
 

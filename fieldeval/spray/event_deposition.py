@@ -1,4 +1,6 @@
-"""Optional stage: how much of each spray event of a run landed on its plant (Zhou et al. 2021, Eq 20-22).
+"""Deposition of a run's spray events: how much of each landed on its plant (Zhou et al. 2021, Eq 20-22).
+
+The computation behind the optional ``deposition`` stage (fieldeval/stages/deposition.py).
 
 For every spray event the nozzle is taken to pass over a procedural cabbage scaled to the
 registered plant's extent (field frame): laterally at the plant's centre, along track from
@@ -20,11 +22,11 @@ import numpy as np
 import pandas as pd
 
 from ..errors import FieldevalError
+from .canopy import PAPER_SPACING_M, prepare_cloud, procedural_cabbage, scale_to_extent
 from .droplets import SourceParams
 from .flight import FlightParams, fly
 from .hits import CloudIndex, build_index
 from .metrics import DEFAULT_POINTS_PER_AREA, deposition_cv, deposition_rate
-from .plant import PAPER_SPACING_M, prepare_cloud, procedural_cabbage, scale_to_extent
 from .sweep import release
 
 EVENT_COLUMNS = ("nozzle", "plant_id", "t_on_ns", "t_off_ns", "y_start_m", "y_end_m")
@@ -61,6 +63,20 @@ def _plant_id(v) -> int | None:
     return None if int(v) < 0 else int(v)
 
 
+def _check_settings(nozzle_height_m: float, speed_m_s: float, droplets_per_step: int, seed: int,
+                    step_s: float) -> None:
+    if not (math.isfinite(nozzle_height_m) and nozzle_height_m > 0):
+        raise FieldevalError(f"nozzle height must be > 0 m, got {nozzle_height_m}")
+    if not (math.isfinite(speed_m_s) and speed_m_s >= 0):
+        raise FieldevalError(f"boom speed must be >= 0 m/s, got {speed_m_s}")
+    if int(droplets_per_step) != droplets_per_step or droplets_per_step < 1:
+        raise FieldevalError(f"droplets per step must be a positive integer, got {droplets_per_step}")
+    if int(seed) != seed or seed < 0:
+        raise FieldevalError(f"seed must be a non-negative integer, got {seed}")
+    if not step_s > 0:
+        raise FieldevalError(f"spray step must be > 0 s, got {step_s}")
+
+
 def deposition_for_events(
     events: pd.DataFrame,
     plants: pd.DataFrame,
@@ -82,16 +98,7 @@ def deposition_for_events(
     """
     _require(events, EVENT_COLUMNS, "spray events")
     _require(plants, PLANT_COLUMNS, "plants")
-    if not (math.isfinite(nozzle_height_m) and nozzle_height_m > 0):
-        raise FieldevalError(f"nozzle height must be > 0 m, got {nozzle_height_m}")
-    if not (math.isfinite(speed_m_s) and speed_m_s >= 0):
-        raise FieldevalError(f"boom speed must be >= 0 m/s, got {speed_m_s}")
-    if int(droplets_per_step) != droplets_per_step or droplets_per_step < 1:
-        raise FieldevalError(f"droplets per step must be a positive integer, got {droplets_per_step}")
-    if int(seed) != seed or seed < 0:
-        raise FieldevalError(f"seed must be a non-negative integer, got {seed}")
-    if not step_s > 0:
-        raise FieldevalError(f"spray step must be > 0 s, got {step_s}")
+    _check_settings(nozzle_height_m, speed_m_s, droplets_per_step, seed, step_s)
     ids = [_plant_id(v) for v in plants["plant_id"]]
     if any(i is None for i in ids) or len(set(ids)) != len(ids):
         raise FieldevalError("plants table: plant_id must be unique non-negative integers")

@@ -1,4 +1,4 @@
-"""Boom hydraulics plant: PWM pump, boom compliance, orifice nozzles, valves, pressure sensor.
+"""The boom hydraulics (the controlled plant): PWM pump, boom compliance, orifice nozzles, valves, pressure sensor.
 
 The plant of Nasir et al. 2023 ("Spraying control system", Fig 5-6, Table 4):
 
@@ -32,7 +32,6 @@ plausible values for a 12 V diaphragm pump and a short hose boom (see ``BoomPara
 from __future__ import annotations
 
 import math
-
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
 
@@ -40,10 +39,7 @@ import numpy as np
 import pandas as pd
 
 from ..errors import FieldevalError
-
-PA_PER_PSI = 6894.757293168361
-LPM_PER_M3_S = 60_000.0
-NS = 1_000_000_000
+from ..units import NS, PA_PER_PSI
 
 # Nozzle coefficients k_i (l/min per sqrt(Pa)) identified from Nasir Table 4 (5 steady states,
 # 5 nozzles, exact solution of the linear system); see identify.nozzle_coefficients.
@@ -104,7 +100,7 @@ class BoomParams:
     def n_nozzles(self) -> int:
         return len(self.nozzle_k_lpm_per_sqrt_pa)
 
-    def with_(self, **changes) -> "BoomParams":
+    def with_(self, **changes) -> BoomParams:
         """A copy with some fields changed (``dataclasses.replace``)."""
         return replace(self, **changes)
 
@@ -177,29 +173,13 @@ def pwm_for_flow(flow_lpm: float, pressure_pa: float, params: BoomParams) -> flo
     return float(u[j - 1] + (need - s0) / (s1 - s0) * (u[j] - u[j - 1])) if s1 > s0 else float(u[j])
 
 
-def total_k(params: BoomParams, open_mask) -> float:
-    """Sum of the orifice coefficients of the open nozzles."""
-    k = np.asarray(params.nozzle_k_lpm_per_sqrt_pa, float)
-    m = np.asarray(open_mask, bool)
-    if m.shape != k.shape:
-        raise FieldevalError(f"valve state has {m.size} entries, the boom has {k.size} nozzles")
-    return float(k[m].sum())
-
-
-def steady_state(params: BoomParams, open_mask, pressure_pa: float) -> dict:
-    """Steady state at boom pressure P with the given valves open: flows and the PWM that holds it."""
-    k_open = total_k(params, open_mask)
-    q = k_open * np.sqrt(max(pressure_pa, 0.0))
-    return {"pressure_pa": float(pressure_pa), "flow_lpm": float(q), "pwm": pwm_for_flow(q, pressure_pa, params)}
-
-
 def valve_columns(valves: pd.DataFrame) -> list[str]:
     """The ``open_<i>`` columns of a valve table, in nozzle order; FieldevalError if none."""
     cols = [c for c in valves.columns if isinstance(c, str) and c.startswith("open_")]
     try:
         cols.sort(key=lambda c: int(c[5:]))
     except ValueError:
-        raise FieldevalError(f"valve table: columns must be open_0..open_N-1, got {list(valves.columns)}")
+        raise FieldevalError(f"valve table: columns must be open_0..open_N-1, got {list(valves.columns)}") from None
     if not cols or "t_ns" not in valves.columns:
         raise FieldevalError(f"valve table needs t_ns and open_0..open_N-1 columns, got {list(valves.columns)}")
     if [int(c[5:]) for c in cols] != list(range(len(cols))):
@@ -295,3 +275,10 @@ def params_for_rig(n_nozzles: int, nozzle_flow_lpm: float, nominal_pressure_pa: 
         notes=(f"scaled from Nasir 2023 plant for {n_nozzles} x {nozzle_flow_lpm} l/min at "
                f"{nominal_pressure_pa:.0f} Pa",),
     )
+
+
+def with_relief(params: BoomParams, p_ref_pa: float, crack_frac: float, nozzles: float) -> BoomParams:
+    """A relief valve opening at ``crack_frac * p_ref_pa`` that passes ``nozzles`` nozzles' flow
+    0.25 * p_ref_pa above its crack pressure."""
+    q_nozzle = float(np.mean(params.nozzle_k_lpm_per_sqrt_pa)) * math.sqrt(p_ref_pa)
+    return params.with_(relief_crack_pa=crack_frac * p_ref_pa, relief_lpm_per_pa=nozzles * q_nozzle / (0.25 * p_ref_pa))

@@ -1,4 +1,4 @@
-"""Plant point clouds: loading, a procedural cabbage, downsampling (Zhou et al. 2021, "Crop modeling").
+"""Crop canopy point clouds: loading, a procedural cabbage, downsampling (Zhou et al. 2021, "Crop modeling").
 
 The paper scanned a Chinese cabbage (45,235 points) and reduced it so that no two points are
 closer than ``d_s = 2 mm`` (4,574 points), the spacing the hit test (Eq 15-19) relies on.
@@ -289,7 +289,8 @@ def scale_to_extent(
     """Map a cloud's x-y bounding box onto a field-frame plant box; heights scale by sqrt(sx sy)."""
     if not (x_max_m > x_min_m and y_max_m > y_min_m):
         raise FieldevalError(
-            f"plant extent must have x_max > x_min and y_max > y_min, got x [{x_min_m}, {x_max_m}], y [{y_min_m}, {y_max_m}]"
+            f"plant extent must have x_max > x_min and y_max > y_min, "
+            f"got x [{x_min_m}, {x_max_m}], y [{y_min_m}, {y_max_m}]"
         )
     pts = place_on_ground(points_m)
     lo, hi = pts.min(axis=0), pts.max(axis=0)
