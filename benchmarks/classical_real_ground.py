@@ -44,9 +44,10 @@ sys.path.insert(0, str(ROOT))
 from fieldeval import geometry  # noqa: E402
 from fieldeval.config import load_pipeline  # noqa: E402
 from fieldeval.evaluation.detection import detection_prf  # noqa: E402
-import importlib  # noqa: E402
 
-D = importlib.import_module("fieldeval.stages.detect")   # the module, not the stage of that name
+from fieldeval.detection import exg as D  # noqa: E402
+from fieldeval.sections import Detect  # noqa: E402
+from fieldeval.stages.detect import make_detector  # noqa: E402
 
 W, H = 320, 240
 FX = FY = 533.33
@@ -95,7 +96,7 @@ def before_detector(merge_distance_px: float = 30.0, min_area_px: int = 40, min_
 
 
 def after_detector(params: dict, to_ground, **over):
-    return D.make_detector({**params, **over, "detector": "exg-otsu"}, 1.0, to_ground)
+    return make_detector(Detect(**{**params, **over, "detector": "exg-otsu"}), 1.0, to_ground)
 
 
 def load_photos(data: Path):
@@ -180,7 +181,7 @@ def main() -> None:
     args = ap.parse_args()
     if not (args.data / "images").is_dir():
         sys.exit(f"no photos under {args.data}/images (set --data or FIELDEVAL_SHARED_DATA)")
-    params = load_pipeline(args.pipeline)["detect"]
+    params = load_pipeline(args.pipeline).detect.to_dict()
     photos = load_photos(args.data)
     crops = bare_crops(args.data)
     sets = {"bare": crops, "bare + green cast": [cast(c) for c in crops],

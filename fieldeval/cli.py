@@ -28,6 +28,7 @@ SUBCOMMAND_MODULES = [
     "fieldeval.hydraulics.cli",
     "fieldeval.spray.cli",
     "fieldeval.detection.cli",
+    "fieldeval.runs.cli",
 ]
 
 DEBUG_HELP = "show the full traceback of an error, and warnings with their source line"
@@ -70,8 +71,8 @@ def build_parser() -> argparse.ArgumentParser:
         try:
             module = importlib.import_module(name)
         except ModuleNotFoundError as exc:
-            if exc.name != name:
-                raise
+            if not (name == exc.name or name.startswith(f"{exc.name}.")):
+                raise                          # a missing dependency, not a missing module
             continue
         module.add_subcommands(sub)
     for _, child in _walk(parser):

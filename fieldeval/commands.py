@@ -17,37 +17,36 @@ def _progress(log_name: str):
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from .run import output_dirs, run_log, run_logs
+    from .executors import output_dirs, run_logs
+    from .run import RunFailure, run_log
 
     logs = [Path(p) for p in args.logs]
     _check_pipeline_arg(args.pipeline)
     outs = output_dirs(logs, Path(args.out))
     if len(logs) == 1:  # one log: errors propagate as one line, per-stage progress
-        m = run_log(logs[0], outs[0], pipeline=args.pipeline, cache_dir=args.cache,
-                    progress=None if args.quiet else _progress(logs[0].name), salvage=args.salvage)
-        print(f"fieldeval run: {logs[0]} -> {outs[0]}/metrics.json, {_pipeline_used(outs[0])}", file=sys.stderr)
-        print(summary_line(logs[0].name, m))
+        run = run_log(logs[0], outs[0], pipeline=args.pipeline, cache_dir=args.cache,
+                      progress=None if args.quiet else _progress(logs[0].name), salvage=args.salvage)
+        print(f"fieldeval run: {logs[0]} -> {outs[0]}/metrics.json, {run.pipeline_line()}", file=sys.stderr)
+        print(summary_line(logs[0].name, run.metrics))
         if args.rerun:
-            from .config import load_pipeline
             from .report.rerun_export import export_rerun
 
-            topics = load_pipeline(_manifest_pipeline(outs[0]))["topics"]
-            print(f"fieldeval run: Rerun recording {export_rerun(logs[0], outs[0], args.rerun, topics, args.salvage)}", file=sys.stderr)
+            recording = export_rerun(logs[0], outs[0], args.rerun, run.pipeline.topics.to_dict(), args.salvage)
+            print(f"fieldeval run: Rerun recording {recording}", file=sys.stderr)
         return 0
     if args.rerun:
         raise FieldevalError("--rerun takes one log")
-    where = dict(zip(logs, outs))
 
-    def done(log: Path, res: dict) -> None:
-        if "error" in res:
-            print(f"fieldeval run: {log}: error: {res['error']}", file=sys.stderr)
+    def done(log: Path, res) -> None:
+        if isinstance(res, RunFailure):
+            print(f"fieldeval run: {log}: error: {res.error}", file=sys.stderr)
         else:
-            print(summary_line(log.name, res["metrics"]))
-            print(f"  -> {where[log]}/metrics.json, {_pipeline_used(where[log])}", file=sys.stderr)
+            print(summary_line(log.name, res.metrics))
+            print(f"  -> {res.out_dir}/metrics.json, {res.pipeline_line()}", file=sys.stderr)
 
     results = run_logs(logs, Path(args.out), pipeline=args.pipeline, cache_dir=args.cache, jobs=args.jobs,
                        on_done=done, salvage=args.salvage)
-    failed = sum("error" in r for r in results)
+    failed = sum(isinstance(r, RunFailure) for r in results)
     if failed:
         print(f"fieldeval run: {failed} of {len(logs)} logs failed", file=sys.stderr)
     return 2 if failed else 0
@@ -62,20 +61,6 @@ def _check_pipeline_arg(pipeline: str | None) -> None:
 
     if pipeline and os.path.lexists(pipeline):
         require_regular_file(pipeline, "pipeline file")
-
-
-def _manifest_pipeline(run_dir: Path) -> str:
-    import json
-
-    return json.loads((run_dir / "manifest.json").read_text())["pipeline"]["path"]
-
-
-def _pipeline_used(run_dir: Path) -> str:
-    """``pipeline PATH (sha256 …)``: which pipeline file the run used, from its manifest."""
-    import json
-
-    p = json.loads((run_dir / "manifest.json").read_text())["pipeline"]
-    return f"pipeline {p['path']} (sha256 {p['sha256'][:12]})"
 
 
 def summary_line(name: str, m: dict) -> str:

@@ -20,67 +20,17 @@ import re
 import tomllib
 from functools import lru_cache
 from pathlib import Path
+from collections.abc import Mapping
 from typing import Any
 
 import jsonschema
 
 from .errors import FieldevalError
-from .logs.roles import DEFAULT_TOPICS
 from .resources import models_dir, pipelines_dir, schemas_dir
+from .sections import Pipeline, defaults
 
-#: Values used where a pipeline file is silent. Sections follow the data flow.
-DEFAULTS: dict[str, dict[str, Any]] = {
-    "pipeline": {"paper": "none", "seed": 0},
-    "topics": dict(DEFAULT_TOPICS),
-    "rig": {
-        "camera_tilt_deg": 0.0,
-        "camera_x_m": 0.0,
-        "camera_y_m": 0.0,
-        "pattern_length_m": 0.0,
-        "encoder_ticks_per_rev": 1024,
-        "wheel_joints": ["wheel_left_joint", "wheel_right_joint"],
-    },
-    "detect": {
-        "detector": "exg-otsu",
-        "decode_reduction": "auto",
-        "detect_width_px": 320,
-        "min_area_px": 40,
-        "min_exg": 20.0,
-        "min_contrast_exg": 30.0,
-        "max_vegetation_fraction": 0.7,
-        "merge_distance_m": 0.05,
-        "merge_min_fill": 0.4,
-        "ignore_border_px": 2,
-    },
-    "localize": {"camera_model": "pinhole"},
-    "register": {"match_distance_m": 0.08, "min_observations": 2},
-    "schedule": {
-        "model": "delay_action",
-        "margin_m": 0.01,
-        "trigger_line_frac": 0.0,
-        "processing_time_s": 0.03,
-        "command_latency_s": 0.005,
-        "valve_open_s": 0.045,
-        "valve_close_s": 0.03,
-        "droplet_speed_m_s": 8.0,
-        "speed_window_s": 0.2,
-        "min_open_s": 0.0,
-    },
-    "actuate": {
-        "valve_open_s": 0.045,
-        "valve_close_s": 0.03,
-        "command_latency_s": 0.005,
-        "nozzle_flow_lpm": 0.8,
-        "nominal_pressure_pa": 300000.0,
-        "flow_grid_hz": 50.0,
-        "droplet_speed_m_s": 8.0,
-        "volume_model": "hydraulics",
-    },
-    "deposition": {"enabled": False, "droplets_per_step": 20},
-    "control": {"enabled": True, "controllers": ["cascaded", "df_cascaded"], "volume_controller": "df_cascaded",
-                "relief_nozzles": 2.0},
-    "evaluate": {"detection_iou": 0.5, "bootstrap_samples": 2000, "command_tolerance_s": 0.05},
-}
+#: Values used where a pipeline file is silent (the defaults of :mod:`fieldeval.sections`).
+DEFAULTS: dict[str, dict[str, Any]] = defaults()
 
 
 @lru_cache(maxsize=1)
@@ -166,8 +116,10 @@ def validate_pipeline(cfg: dict, source: str = "<pipeline>", text: str = "") -> 
     raise FieldevalError(f"{loc}: {_where(path)}: {message}")
 
 
-def load_pipeline(path: str | Path) -> dict[str, Any]:
-    """Read, merge over DEFAULTS and validate a pipeline file. Adds ``_source`` (path)."""
+def load_pipeline(path: str | Path, overrides: Mapping[str, Any] | None = None) -> Pipeline:
+    """Read a pipeline file, apply ``overrides`` (``{"schedule.margin_m": 0.02}``: the
+    ``--set SECTION.KEY=VALUE`` of a sweep), merge over DEFAULTS, validate, and return it
+    typed (:class:`~fieldeval.sections.Pipeline`). The one reader of pipeline files."""
     path = Path(path)
     if not path.is_file():
         known = ", ".join(sorted(p.name for p in pipelines_dir().glob("*.toml")))
@@ -179,9 +131,12 @@ def load_pipeline(path: str | Path) -> dict[str, Any]:
     except tomllib.TOMLDecodeError as exc:
         raise FieldevalError(f"{path}: not valid TOML: {exc}") from None
     validate_pipeline(raw, str(path), text)
+    set_items = tuple(sorted((overrides or {}).items()))
+    if set_items:
+        raw = apply_overrides(raw, set_items)
+        validate_pipeline(raw, f"{path} with --set {', '.join(k for k, _ in set_items)}")
     cfg = _deep_merge(DEFAULTS, raw)
     validate_pipeline(cfg, str(path), text)
-    n_nozzles = len(cfg["rig"]["nozzle_x_m"])
     if sorted(cfg["rig"]["nozzle_x_m"]) != list(cfg["rig"]["nozzle_x_m"]):
         raise FieldevalError(f"{path}:{_line_of(text, ['rig', 'nozzle_x_m'])}: [rig].nozzle_x_m must be in "
                              f"increasing lateral order (nozzle 0 leftmost); got {cfg['rig']['nozzle_x_m']}")
@@ -190,9 +145,21 @@ def load_pipeline(path: str | Path) -> dict[str, Any]:
     for section in ("schedule", "actuate"):
         if "valve_fit" in cfg[section]:
             cfg[section].update(_timing_from_fit(path, text, section, cfg[section].pop("valve_fit")))
-    cfg["_source"] = str(path)
-    cfg["_n_nozzles"] = n_nozzles
-    return cfg
+    return Pipeline.from_dict(cfg, source=str(path), overrides=set_items)
+
+
+def apply_overrides(raw: dict[str, Any], items: tuple[tuple[str, Any], ...]) -> dict[str, Any]:
+    """``raw`` with each ``SECTION.KEY`` of ``items`` set (a copy); unknown sections and
+    keys are caught by the schema check that follows."""
+    out = copy.deepcopy(raw)
+    for dotted, value in items:
+        section, dot, key = dotted.partition(".")
+        if not (section and dot and key) or "." in key:
+            raise FieldevalError(f"--set {dotted}: expected SECTION.KEY (e.g. schedule.margin_m)")
+        if not isinstance(out.setdefault(section, {}), dict):
+            raise FieldevalError(f"--set {dotted}: [{section}] is not a section")
+        out[section][key] = value
+    return out
 
 
 #: A pipeline or valve-fit file larger than this is not one (and is not read whole).

@@ -1,8 +1,9 @@
 """Stage graph, content-addressed cache and the in-process executor.
 
 A stage is a plain function decorated with :func:`stage`. Its parameters name its inputs:
-``log`` (the log being replayed), ``cfg`` (the resolved pipeline; only the sections the
-stage declares are hashed) and the names of upstream stages, whose outputs arrive as
+``log`` (the log being replayed), ``cfg`` (the typed pipeline, :class:`~fieldeval.sections.Pipeline`,
+in which only the sections the stage declares can be read; they alone enter its cache key)
+and the names of upstream stages, whose outputs arrive as
 ``dict[str, DataFrame | dict]``. The graph is derived from the signatures (Hamilton-style),
 not hand-wired. Each stage's outputs are stored under a key = sha256(stage name, stage
 version, fieldeval's source code, its pipeline sections, the keys of its inputs); a stage
@@ -32,6 +33,7 @@ from typing import Any, Callable
 import pandas as pd
 
 from .io import dumps_json, parquet_bytes, unique_name, write_new_file
+from .sections import Pipeline
 
 Outputs = dict[str, Any]  # table name -> DataFrame, or a JSON-able dict
 
@@ -102,9 +104,9 @@ def code_fingerprint() -> str:
     return h.hexdigest()
 
 
-def stage_key(s: Stage, cfg: dict, input_keys: dict[str, str]) -> str:
+def stage_key(s: Stage, cfg: Pipeline, input_keys: dict[str, str]) -> str:
     payload = {"stage": s.name, "version": s.version, "code": code_fingerprint(),
-               "params": {sec: cfg.get(sec) for sec in s.sections}, "inputs": input_keys}
+               "params": {sec: cfg.section(sec).to_dict() for sec in s.sections}, "inputs": input_keys}
     return hashlib.sha256(dumps_json(payload).encode()).hexdigest()
 
 
@@ -300,10 +302,11 @@ class RunResult:
     seconds: dict[str, float] = field(default_factory=dict)
 
 
-def run_stages(stages: list[Stage], *, log: Any, log_key: str, cfg: dict, cache_dir: Path | None,
+def run_stages(stages: list[Stage], *, log: Any, log_key: str, cfg: Pipeline, cache_dir: Path | None,
                progress: Callable[[str, str], None] | None = None) -> RunResult:
     """Run (or load from ``cache_dir``) every stage in dependency order. Cache entries are
-    verified on load (see :class:`StageCache`); a bad cache never stops a run."""
+    verified on load (see :class:`StageCache`); a bad cache never stops a run. Each stage's
+    ``cfg`` is ``cfg.only(stage.sections)``: it can read no section its cache key misses."""
     outputs: dict[str, Outputs] = {}
     keys: dict[str, str] = {}
     cached: dict[str, bool] = {}
@@ -313,7 +316,7 @@ def run_stages(stages: list[Stage], *, log: Any, log_key: str, cfg: dict, cache_
         input_keys = {"log": log_key, **{d: keys[d] for d in s.inputs}}
         key = keys[s.name] = stage_key(s, cfg, input_keys)
         t0 = time.perf_counter()
-        off = [sec for sec in s.sections if isinstance(cfg.get(sec), dict) and cfg[sec].get("enabled") is False]
+        off = [sec for sec in s.sections if getattr(cfg.section(sec), "enabled", True) is False]
         loaded = cache.load(s.name, key)
         if loaded is not None:
             outputs[s.name], cached[s.name] = loaded, True
@@ -325,7 +328,7 @@ def run_stages(stages: list[Stage], *, log: Any, log_key: str, cfg: dict, cache_
             if "log" in params:
                 kwargs["log"] = log
             if "cfg" in params:
-                kwargs["cfg"] = cfg
+                kwargs["cfg"] = cfg.only(s.sections)
             encoded = _encode(s.func(**kwargs))
             cache.save(s.name, key, encoded)
             # later stages see exactly what a warm run loads, with or without a cache

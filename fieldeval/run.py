@@ -1,8 +1,11 @@
 """Replay one log through the stage graph and write its results.
 
-``run_log`` is what ``fieldeval run`` calls for each log. Outputs in ``out_dir``:
-``metrics.json`` (deterministic, apart from its ``performance`` section), ``manifest.json``
-(resolved pipeline, input hashes, package versions), and ``tables/<stage>.<table>.parquet``.
+``run_log`` is what ``fieldeval run`` calls for each log; it returns a :class:`RunOutcome`
+(metrics, manifest, tables, the typed pipeline), which the CLI, the reports and the
+executors (:mod:`fieldeval.executors`) use. Outputs in ``out_dir``: ``metrics.json``
+(deterministic, apart from its ``performance`` section; checked against
+``schemas/metrics.schema.json`` before it is written), ``manifest.json`` (resolved pipeline,
+input hashes, package versions), and ``tables/<stage>.<table>.parquet``.
 """
 
 from __future__ import annotations
@@ -12,19 +15,24 @@ import sys
 import time
 from importlib import metadata as importlib_metadata
 from pathlib import Path
-from typing import Any, Callable
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import pandas as pd
 
 from . import __version__
 from .config import load_pipeline, resolve_pipeline_path, shipped_pipeline
-from .errors import FieldevalError, one_line_warnings
-from .io import write_json, write_parquet
+from .errors import FieldevalError
+from .io import to_jsonable, write_json, write_parquet
 from .logs.reader import open_log
+from .metrics import METRICS_SCHEMA_ID, validate_metrics
 from .outputs import output_cache_folder, replace_folder
 from .pipeline import file_sha256, run_stages
+from .sections import Pipeline
 from .stages import STAGES
 
 PACKAGES = ["numpy", "pandas", "pyarrow", "opencv-python-headless", "mcap", "mcap-ros2-support", "rosbags", "scipy"]
-METRICS_SCHEMA = "fieldeval/metrics/1"
 
 
 def pipeline_for_log(log, explicit: str | None) -> Path:
@@ -51,31 +59,68 @@ def package_versions() -> dict[str, str]:
     return out
 
 
+@dataclass(frozen=True)
+class RunOutcome:
+    """One replayed log, as written to ``out_dir``: ``metrics`` (metrics.json), ``manifest``
+    (manifest.json), the typed ``pipeline`` it ran with, and its tables by ``stage.table`` name
+    (:meth:`table` reads one from ``tables/``)."""
+
+    log_path: Path
+    out_dir: Path
+    pipeline_path: Path
+    pipeline: Pipeline
+    metrics: dict[str, Any]
+    manifest: dict[str, Any]
+    table_files: dict[str, Path] = field(default_factory=dict)
+
+    def table(self, name: str) -> pd.DataFrame:
+        """A stage table, e.g. ``evaluate.plant_deviations``."""
+        if name not in self.table_files:
+            raise FieldevalError(f"run {self.out_dir} has no table {name!r} (tables: {', '.join(self.table_files)})")
+        return pd.read_parquet(self.table_files[name])
+
+    def pipeline_line(self) -> str:
+        """``pipeline PATH (sha256 …)``: which pipeline file the run used."""
+        return f"pipeline {self.pipeline_path} (sha256 {self.metrics['pipeline']['sha256'][:12]})"
+
+
+@dataclass(frozen=True)
+class RunFailure:
+    """A log that could not be replayed: the one-line reason (the executors' other result)."""
+
+    log_path: Path
+    out_dir: Path
+    error: str
+
+
 def run_log(log_path: str | Path, out_dir: str | Path, *, pipeline: str | None = None,
             cache_dir: str | Path | None = None, progress: Callable[[str, str], None] | None = None,
-            salvage: bool = False) -> dict[str, Any]:
-    """Replay and evaluate one log; returns the metrics dict that was written. A damaged log
-    stops with one FieldevalError line before any stage runs (cached or not) unless
-    ``salvage``: then only what survives is evaluated (``log.damage_report()``)."""
+            salvage: bool = False, overrides: Mapping[str, Any] | None = None) -> RunOutcome:
+    """Replay and evaluate one log. A damaged log stops with one FieldevalError line before
+    any stage runs (cached or not) unless ``salvage``: then only what survives is evaluated
+    (``log.damage_report()``). ``overrides`` set pipeline keys (``{"schedule.margin_m": 0.02}``)
+    over the file's; they are recorded in metrics.json and manifest.json."""
     log_path = Path(log_path)
     out_dir = Path(out_dir)
     cache = output_cache_folder(out_dir, cache_dir)  # OUT checked first: one line, before the replay
     t_start = time.perf_counter()
     with open_log(log_path, salvage=salvage) as log:
         pipe_path = pipeline_for_log(log, pipeline)
-        cfg = load_pipeline(pipe_path)
+        cfg = load_pipeline(pipe_path, overrides)
         log_sha = file_sha256(log_path)
         result = run_stages(STAGES, log=log, log_key=log_sha, cfg=cfg, cache_dir=cache, progress=progress)
         log_format = log.format
     wall_s = time.perf_counter() - t_start
-    evaluation = result.outputs["evaluate"]
     n_frames = int(len(result.outputs["detect"]["frames"]))
     detect_s = result.seconds["detect"]
+    pipeline_meta = {"name": cfg.info.name, "file": pipe_path.name, "sha256": file_sha256(pipe_path)}
+    if cfg.overrides:
+        pipeline_meta["overrides"] = dict(cfg.overrides)
     metrics = {
-        "schema": METRICS_SCHEMA,
+        "schema": METRICS_SCHEMA_ID,
         "log": {"file": log_path.name, "sha256": log_sha, "format": log_format},
-        "pipeline": {"name": cfg["pipeline"]["name"], "file": pipe_path.name, "sha256": file_sha256(pipe_path)},
-        **evaluation["metrics"],
+        "pipeline": pipeline_meta,
+        **result.outputs["evaluate"]["metrics"],
         "performance": {
             "note": "wall-clock figures of this run; the only section that differs between runs",
             "frames": n_frames,
@@ -85,72 +130,23 @@ def run_log(log_path: str | Path, out_dir: str | Path, *, pipeline: str | None =
             "total_seconds": wall_s,
         },
     }
+    validate_metrics(to_jsonable(metrics), f"{out_dir / 'metrics.json'} (about to be written)")
+    manifest = {
+        "fieldeval_version": __version__,
+        "command": " ".join(Path(a).name if i == 0 else a for i, a in enumerate(sys.argv)),
+        "log": {"path": str(log_path), "sha256": log_sha, "format": log_format},
+        "pipeline": {"path": str(pipe_path), "sha256": pipeline_meta["sha256"], "resolved": cfg.to_dict(),
+                     **({"overrides": dict(cfg.overrides)} if cfg.overrides else {})},
+        "stage_keys": result.keys,
+        "packages": package_versions(),
+    }
+    tables = {f"{stage_name}.{name}": value for stage_name, outputs in result.outputs.items()
+              for name, value in outputs.items() if isinstance(value, pd.DataFrame)}
     # staged next to OUT, then swapped in whole (fieldeval/outputs.py); the cache moves along
     with replace_folder(out_dir, keep=[cache]) as staged:
-        tables = staged / "tables"
-        for stage_name, outputs in result.outputs.items():
-            for name, value in outputs.items():
-                if hasattr(value, "to_parquet"):
-                    write_parquet(tables / f"{stage_name}.{name}.parquet", value)
-        write_json(staged / "manifest.json", {
-            "fieldeval_version": __version__,
-            "command": " ".join(Path(a).name if i == 0 else a for i, a in enumerate(sys.argv)),
-            "log": {"path": str(log_path), "sha256": log_sha, "format": log_format},
-            "pipeline": {"path": str(pipe_path), "sha256": metrics["pipeline"]["sha256"],
-                         "resolved": {k: v for k, v in cfg.items() if not k.startswith("_")}},
-            "stage_keys": result.keys,
-            "packages": package_versions(),
-        })
+        for name, table in tables.items():
+            write_parquet(staged / "tables" / f"{name}.parquet", table)
+        write_json(staged / "manifest.json", manifest)
         write_json(staged / "metrics.json", metrics)
-    return metrics
-
-
-def output_dirs(logs: list[Path], out_dir: Path) -> list[Path]:
-    """``out_dir`` for one log, ``out_dir/<log name>`` for several (names must differ)."""
-    stems = [p.name.removesuffix(".mcap").removesuffix(".bag") for p in logs]
-    if len(set(stems)) != len(stems):
-        raise FieldevalError("several logs share a name; their output folders would collide: " + ", ".join(stems))
-    return [out_dir] if len(logs) == 1 else [out_dir / s for s in stems]
-
-
-def _run_one(log: str, out: str, pipeline: str | None, cache_dir: str | None, salvage: bool = False) -> dict:
-    """One log, never raising: ``{"metrics": ...}`` or ``{"error": one line}`` (Dask task;
-    its warnings print as one line in the worker too)."""
-    try:
-        with one_line_warnings():
-            return {"metrics": run_log(log, out, pipeline=pipeline, cache_dir=cache_dir, salvage=salvage)}
-    except FieldevalError as exc:
-        return {"error": str(exc)}
-    except Exception as exc:  # a bug, not bad input: still one line per log, the others go on
-        return {"error": f"internal error ({type(exc).__name__}: {exc}); please report it"}
-
-
-def run_logs(logs: list[str | Path], out_dir: str | Path, *, pipeline: str | None = None,
-             cache_dir: str | Path | None = None, jobs: int = 1,
-             on_done: Callable[[Path, dict], None] | None = None, salvage: bool = False) -> list[dict]:
-    """Replay several logs, in this process (``jobs=1``) or as one Dask task per log on a
-    local cluster of ``jobs`` worker processes. Results (``{"metrics"}`` or ``{"error"}``)
-    come back in input order and are identical for any executor; one log's failure never
-    stops the others. ``on_done(log, result)`` is called as each log finishes."""
-    logs = [Path(p) for p in logs]
-    outs = output_dirs(logs, Path(out_dir))
-    args = [(str(lg), str(o), pipeline, str(cache_dir) if cache_dir else None, salvage) for lg, o in zip(logs, outs)]
-    results: list[dict | None] = [None] * len(logs)
-    if jobs <= 1 or len(logs) == 1:
-        for i, a in enumerate(args):
-            results[i] = _run_one(*a)
-            if on_done:
-                on_done(logs[i], results[i])
-        return results  # type: ignore[return-value]
-    from dask.distributed import Client, LocalCluster, as_completed
-
-    with LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
-            Client(cluster) as client:
-        futures = [client.submit(_run_one, *a, key=f"fieldeval-run-{i}-{a[0]}", pure=False) for i, a in enumerate(args)]
-        index = {f.key: i for i, f in enumerate(futures)}
-        for fut, res in as_completed(futures, with_results=True):
-            i = index[fut.key]
-            results[i] = res
-            if on_done:
-                on_done(logs[i], res)
-    return results  # type: ignore[return-value]
+    return RunOutcome(log_path, out_dir, pipe_path, cfg, metrics, manifest,
+                      {name: out_dir / "tables" / f"{name}.parquet" for name in tables})

@@ -85,7 +85,7 @@ def test_damaged_entry_is_recomputed_with_one_warning(ref, tmp_path, capfd, kind
     folder = entry(cache, "read")
     damage(folder)
     capfd.readouterr()
-    m = run_log(E1, tmp_path / "out", cache_dir=cache)
+    m = run_log(E1, tmp_path / "out", cache_dir=cache).metrics
     err = capfd.readouterr().err
     lines = [ln for ln in err.splitlines() if ln.startswith("fieldeval:")]
     assert len(lines) == 1 and lines[0].startswith(f"fieldeval: cache entry read/{folder.name} is damaged ("), err
@@ -96,7 +96,7 @@ def test_damaged_entry_is_recomputed_with_one_warning(ref, tmp_path, capfd, kind
     assert tables(tmp_path / "out") == tables(ref)
     assert deterministic(tmp_path / "out") == deterministic(ref)
     assert _load(folder, "read", folder.name) is not None   # replaced by a good entry
-    assert all(run_log(E1, tmp_path / "out", cache_dir=cache)["performance"]["stages_from_cache"].values())
+    assert all(run_log(E1, tmp_path / "out", cache_dir=cache).metrics["performance"]["stages_from_cache"].values())
 
 
 def test_flipped_bit_then_changed_control_section(ref, tmp_path, capfd):
@@ -110,7 +110,7 @@ def test_flipped_bit_then_changed_control_section(ref, tmp_path, capfd):
     shutil.copytree(ref / CACHE, cache)
     f = entry(cache, "read") / "pressure.parquet"
     flip_bit(f, len(f.read_bytes()) // 3)
-    m = run_log(E1, tmp_path / "warm", pipeline=str(pipe), cache_dir=cache)
+    m = run_log(E1, tmp_path / "warm", pipeline=str(pipe), cache_dir=cache).metrics
     assert m["performance"]["stages_from_cache"]["read"] is False
     assert m["performance"]["stages_from_cache"]["control"] is False
     assert "is damaged" in capfd.readouterr().err
@@ -132,7 +132,7 @@ def test_unusable_cache_folder_warns_once_and_runs_without(ref, tmp_path, capfd,
     if where == "/sys" and os.access("/sys", os.W_OK) and os.geteuid() != 0:
         pytest.skip("/sys is writable for this user")
     capfd.readouterr()
-    m = run_log(E1, tmp_path / "out", cache_dir=cache)
+    m = run_log(E1, tmp_path / "out", cache_dir=cache).metrics
     err = capfd.readouterr().err
     lines = [ln for ln in err.splitlines() if ln.startswith("fieldeval:")]
     assert len(lines) == 1 and "running without the cache" in lines[0] and str(cache) in lines[0], err

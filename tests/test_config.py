@@ -18,9 +18,9 @@ ROOT = Path(__file__).resolve().parent.parent
 @pytest.mark.parametrize("name", ["zhou2021", "nasir2023"])
 def test_shipped_pipelines_load(name):
     cfg = load_pipeline(ROOT / "pipelines" / f"{name}.toml")
-    assert cfg["pipeline"]["name"] == name
-    assert set(DEFAULTS) <= set(cfg)
-    assert cfg["_n_nozzles"] == len(cfg["rig"]["nozzle_x_m"])
+    assert cfg.info.name == name
+    assert set(DEFAULTS) <= set(cfg.to_dict())
+    assert cfg.rig.n_nozzles == len(cfg.rig.nozzle_x_m)
 
 
 def test_valve_timing_from_fit(tmp_path):
@@ -32,9 +32,9 @@ def test_valve_timing_from_fit(tmp_path):
     (tmp_path / "p.toml").write_text(text)
     cfg = load_pipeline(tmp_path / "p.toml")
     expect = timing_from_fit(fit)
-    assert cfg["actuate"]["valve_open_s"] == expect["valve_open_s"]
-    assert cfg["actuate"]["valve_close_s"] == expect["valve_close_s"]
-    assert "valve_fit" not in cfg["actuate"]
+    assert cfg.actuate.valve_open_s == expect["valve_open_s"]
+    assert cfg.actuate.valve_close_s == expect["valve_close_s"]
+    assert "valve_fit" not in cfg.actuate.to_dict()
     # the optimum's total response is Zhou's ~70 ms
     assert 0.060 < expect["valve_open_s"] + expect["valve_close_s"] < 0.080
 

@@ -12,6 +12,9 @@ import pytest
 
 from fieldeval import geometry
 from fieldeval.config import DEFAULTS
+from fieldeval.detection import exg as E
+from fieldeval.logs import decode as F
+from fieldeval.sections import Detect, Pipeline
 
 D = importlib.import_module("fieldeval.stages.detect")   # the module (the package exports the stage)
 
@@ -27,7 +30,7 @@ def downward(fx: float = 533.33, height_m: float = 0.8, w: int = 320, h: int = 2
 
 
 def detector(to_ground, **over):
-    return D.make_detector({**DEFAULTS["detect"], "detector": "exg-otsu", **over}, 1.0, to_ground)
+    return D.make_detector(Detect(detector="exg-otsu", **over), 1.0, to_ground)
 
 
 def noisy_soil(seed: int, exg_offset: float = 0.0, sigma: float = 7.0, w: int = 320, h: int = 240) -> np.ndarray:
@@ -45,27 +48,27 @@ def noisy_soil(seed: int, exg_offset: float = 0.0, sigma: float = 7.0, w: int = 
 def test_otsu_split_matches_a_hand_computation():
     # two populations: 75 % at ExG 0, 25 % at ExG 100 -> threshold between, means 0 / 100
     exg = np.array([0] * 300 + [100] * 100, np.int16)
-    s = D.otsu_split(exg)
+    s = E.otsu_split(exg)
     assert 0 <= s.threshold < 100
     assert s.soil_mean == pytest.approx(0.0) and s.veg_mean == pytest.approx(100.0)
     assert s.veg_fraction == pytest.approx(0.25) and s.eta == pytest.approx(1.0)
     # one Gaussian population: Otsu halves it near the mean; the class means are
     # 2 sigma sqrt(2/pi) = 1.6 sigma apart and eta = 2/pi
     g = np.round(np.random.default_rng(0).normal(0, 10, 200_000)).astype(np.int16)
-    s = D.otsu_split(g)
+    s = E.otsu_split(g)
     assert s.contrast == pytest.approx(20 * np.sqrt(2 / np.pi), rel=0.03)
     assert s.eta == pytest.approx(2 / np.pi, abs=0.01)
-    assert D.vegetation_split(g, min_contrast_exg=30, max_vegetation_fraction=0.7) is None
+    assert E.vegetation_split(g, min_contrast_exg=30, max_vegetation_fraction=0.7) is None
 
 
 @pytest.mark.parametrize("offset", [0.0, 25.0, 40.0])
 def test_bare_noisy_soil_gives_no_boxes(offset):
     img = noisy_soil(1, exg_offset=offset)
-    exg = D.excess_green_signed(img)
+    exg = E.excess_green_signed(img)
     # the old floor fails here: many soil pixels above ExG 20 with a cast
     if offset >= 25:
         assert (exg > 20).mean() > 0.2
-        old = D.otsu_mask(D.excess_green(img), 20)
+        old = E.otsu_mask(E.excess_green(img), 20)
         assert (old > 0).mean() > 0.1
     assert len(detector(downward())(img)) == 0
 
@@ -82,7 +85,7 @@ def test_a_small_plant_in_a_large_frame_is_found():
     """A 1 % vegetation fraction: Otsu's eta is low, the contrast is not."""
     img = noisy_soil(3, w=640, h=480)
     cv2.circle(img, (300, 200), 30, LEAF_BGR, -1)
-    s = D.otsu_split(D.excess_green_signed(img))
+    s = E.otsu_split(E.excess_green_signed(img))
     assert s.veg_fraction < 0.02 and s.contrast > 60
     assert len(detector(downward(w=640, h=480, fx=1066.67))(img)) == 1
 
@@ -138,8 +141,8 @@ def test_tilted_camera_scale_changes_with_the_row():
     d_top, d_bottom = np.hypot(gx[0] - gx[1], gy[0] - gy[1]), np.hypot(gx[2] - gx[3], gy[2] - gy[3])
     assert d_top > d_bottom * 1.2
     limit = (d_top + d_bottom) / 2
-    assert len(D.merge_on_ground(boxes_top, to_ground, limit, full, 0.0)) == 2
-    assert len(D.merge_on_ground(boxes_bottom, to_ground, limit, full, 0.0)) == 1
+    assert len(E.merge_on_ground(boxes_top, to_ground, limit, full, 0.0)) == 2
+    assert len(E.merge_on_ground(boxes_bottom, to_ground, limit, full, 0.0)) == 1
 
 
 # --------------------------------------------------------------------------------------
@@ -160,10 +163,10 @@ def forge_size(data: bytes, w: int, h: int) -> bytes:
 
 def test_header_sizes_are_read_without_decoding():
     img = np.full((240, 320, 3), SOIL_BGR, np.uint8)
-    assert D.jpeg_size(jpeg(img)) == (320, 240)
-    assert D.png_size(cv2.imencode(".png", img)[1].tobytes()) == (320, 240)
-    assert D.jpeg_size(forge_size(jpeg(img), 65000, 65000)) == (65000, 65000)
-    assert D.jpeg_size(b"not a jpeg") is None and D.jpeg_size(b"\xff\xd8\xff") is None
+    assert F.jpeg_size(jpeg(img)) == (320, 240)
+    assert F.png_size(cv2.imencode(".png", img)[1].tobytes()) == (320, 240)
+    assert F.jpeg_size(forge_size(jpeg(img), 65000, 65000)) == (65000, 65000)
+    assert F.jpeg_size(b"not a jpeg") is None and F.jpeg_size(b"\xff\xd8\xff") is None
 
 
 def run_stage(tmp_path: Path, payloads: list[bytes], **detect_over) -> dict:
@@ -179,10 +182,10 @@ def run_stage(tmp_path: Path, payloads: list[bytes], **detect_over) -> dict:
             t = t0 + i * 10_000_000
             w.write("/camera/image/compressed", "sensor_msgs/msg/CompressedImage",
                     {"header": header(t, "camera"), "format": "jpeg", "data": data}, t)
-    cfg = {"topics": {"frames": "/camera/image/compressed", "camera_info": "/camera/camera_info"},
-           "rig": {**DEFAULTS["rig"], "camera_height_m": 0.8, "camera_tilt_deg": 0.0},
-           "localize": {"camera_model": "pinhole"},
-           "detect": {**DEFAULTS["detect"], **detect_over}}
+    cfg = Pipeline.from_dict({"topics": {"frames": "/camera/image/compressed", "camera_info": "/camera/camera_info"},
+                              "rig": {**DEFAULTS["rig"], "camera_height_m": 0.8, "camera_tilt_deg": 0.0},
+                              "localize": {"camera_model": "pinhole"},
+                              "detect": {**DEFAULTS["detect"], **detect_over}})
     ci = {"fx": 533.33, "fy": 533.33, "cx": 159.5, "cy": 119.5, "width": 320, "height": 240}
     with open_log(path) as log:
         return D.detect.func({"camera_info": ci}, log, cfg)

@@ -11,7 +11,9 @@ from fieldeval.detection.classical import (DEFAULTS, exg_improved_detector, grou
                                           ground_scaled_detector, merge_within_gap, params_from)
 from fieldeval.errors import FieldevalError
 from fieldeval.evaluation.detection import box_iou
-from fieldeval.stages.detect import exg_otsu_detector, flat_ground, make_detector
+from fieldeval.detection.exg import exg_otsu_detector, flat_ground
+from fieldeval.sections import Detect
+from fieldeval.stages.detect import make_detector
 
 
 def field_image(seed: int = 0, border_plant: bool = False):
@@ -86,7 +88,7 @@ def test_solidity_rejects_a_ragged_clump():
 
 
 def test_pipeline_selects_the_variant_and_scales_pixels():
-    params = {"detector": "exg-improved", "exg_improved": {"open_px": 21, "close_px": 21, "min_area_px": 4000}}
+    params = Detect(detector="exg-improved", exg_improved={"open_px": 21, "close_px": 21, "min_area_px": 4000})
     img, truth = field_image()
     full = make_detector(params, 1.0)(img)
     half_img = cv2.resize(img, (320, 240), interpolation=cv2.INTER_AREA)

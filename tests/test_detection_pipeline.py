@@ -67,9 +67,9 @@ def cnn_pipeline(folder: Path, model_line: str) -> Path:
 def test_pipeline_resolves_the_model_next_to_it_and_hashes_it(tmp_path, tiny_model):
     shutil.copy(tiny_model, tmp_path / "m.pt")
     cfg = load_pipeline(cnn_pipeline(tmp_path, 'model = "m.pt"'))
-    assert Path(cfg["detect"]["model"]) == (tmp_path / "m.pt").resolve()
+    assert Path(cfg.detect.model) == (tmp_path / "m.pt").resolve()
     import hashlib
-    assert cfg["detect"]["model_sha256"] == hashlib.sha256((tmp_path / "m.pt").read_bytes()).hexdigest()
+    assert cfg.detect.model_sha256 == hashlib.sha256((tmp_path / "m.pt").read_bytes()).hexdigest()
     key1 = stage_key(detect_stage, cfg, {"log": "x"})
     with open(tmp_path / "m.pt", "ab") as f:            # a different model file, same name
         f.write(b"\0")
@@ -158,7 +158,7 @@ def test_table5_rows_keep_timing_apart(tmp_path, tiny_model):
     from fieldeval.detection.table5 import COLUMNS, table5_rows
 
     write_tiny_log(tmp_path / "log.mcap", 6)
-    section = {**load_pipeline(ROOT / "pipelines" / "zhou2021.toml")["detect"], "model": str(tiny_model), "threads": 1}
+    section = {**load_pipeline(ROOT / "pipelines" / "zhou2021.toml").detect.to_dict(), "model": str(tiny_model), "threads": 1}
     rows, fps_rows = table5_rows([tmp_path / "log.mcap"], section, sizes_px=(64, 128))
     assert [r["model"].split()[0] for r in rows] == ["exg-otsu", "exg-improved", "cnn", "cnn", "paper:"]
     assert [r["input_size_px"] for r in rows[2:4]] == [64, 128]

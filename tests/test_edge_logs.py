@@ -96,7 +96,7 @@ def drawn(tmp_path_factory):
     d = tmp_path_factory.mktemp("edge_start")
     ground, boxes = draw_ground()
     log = realfield.write_field_log(d / "drawn_start.mcap", [ground], [boxes], chunk_size=64 * 1024)
-    metrics = run_log(log.path, d / "out")
+    metrics = run_log(log.path, d / "out").metrics
     tables = {p.name.removesuffix(".parquet"): pd.read_parquet(p) for p in (d / "out" / "tables").glob("*.parquet")}
     return log, metrics, tables
 

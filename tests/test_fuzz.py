@@ -369,7 +369,7 @@ def _finite_everywhere(obj: Any, who: str, path: str = "") -> None:
 
 
 def _load_and_check(path: Path) -> None:
-    cfg = load_pipeline(path)
+    cfg = load_pipeline(path).to_dict()
     _finite_everywhere(cfg, "load_pipeline")
     rig = cfg["rig"]
     for key in ("camera_height_m", "wheel_radius_m"):

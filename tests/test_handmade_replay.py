@@ -119,7 +119,7 @@ def handmade(tmp_path_factory):
 
 def test_deviation_matches_hand_computation(handmade):
     log, pipe, d = handmade
-    m = run_log(log, d / "out", pipeline=str(pipe))
+    m = run_log(log, d / "out", pipeline=str(pipe)).metrics
     dev = m["spray_deviation"]
     assert dev["d_l_mm"]["n"] == 1 and dev["d_u_mm"]["n"] == 1
     assert dev["d_l_mm"]["mean"] == pytest.approx(15.0, abs=1.0)
@@ -134,7 +134,7 @@ def test_volume_matches_orifice_flow(handmade):
     """One nozzle at the nominal pressure: volume = 1 l/min x open time; broadcast = the same
     nozzle over the same stretch, so saving = 0 with a single plant and a single nozzle."""
     log, pipe, d = handmade
-    m = run_log(log, d / "out2", pipeline=str(pipe))
+    m = run_log(log, d / "out2", pipeline=str(pipe)).metrics
     ch = m["chemical"]
     # open time at the nozzle = T_a + Y2 - Y1 (true values), T_a from the assumed ones
     t_a = (0.15 + 0.02) / SPEED + 0.040 - 0.030
@@ -149,7 +149,7 @@ def test_optional_deposition_stage(handmade, tmp_path):
     log, pipe, d = handmade
     p = tmp_path / "dep.toml"
     p.write_text(pipe.read_text() + "\n[deposition]\nenabled = true\ndroplets_per_step = 10\n")
-    m = run_log(log, tmp_path / "out", pipeline=str(p))
+    m = run_log(log, tmp_path / "out", pipeline=str(p)).metrics
     dep = m["deposition"]
     assert dep["n_events"] == 1
     assert 0.0 < dep["mean_deposition_rate"] < 1.0

@@ -126,7 +126,7 @@ def test_rerun_replaces_everything_but_keeps_the_cache(runs, tmp_path):
     assert "tables/evaluate.plant_deviations.parquet" in results(runs / "ref")["files"]
     assert "tables/evaluate.plant_deviations.parquet" not in results(out)["files"]
     assert (out / CACHE / "read").is_dir()
-    m = run_log(E1, out)   # the kept cache still serves the first log
+    m = run_log(E1, out).metrics   # the kept cache still serves the first log
     assert all(m["performance"]["stages_from_cache"].values())
     assert results(out) == results(runs / "ref")
     assert leftovers(out.parent) == []
@@ -136,7 +136,7 @@ def test_cache_given_inside_out_survives(runs, tmp_path):
     out = tmp_path / "out"
     shutil.copytree(runs / "ref" / CACHE, out / "mycache")
     run_log(E1, out, cache_dir=out / "mycache")
-    m = run_log(E1, out, cache_dir=out / "mycache")
+    m = run_log(E1, out, cache_dir=out / "mycache").metrics
     assert all(m["performance"]["stages_from_cache"].values())
     assert results(out) == results(runs / "ref")
     assert sorted(os.listdir(out)) == ["manifest.json", "metrics.json", "mycache", "tables"]
@@ -372,10 +372,10 @@ def test_sigkill_leaves_old_or_new_results_and_a_later_run_works(runs, tmp_path,
         assert not out.exists()
         olds = [p for p in out.parent.iterdir() if ".out.fieldeval-old-" in p.name]
         assert len(olds) == 1 and raw_files(olds[0]) == before
-    m = run_log(E1, out)
+    m = run_log(E1, out).metrics
     assert results(out) == results(runs / "ref")
     assert leftovers(out.parent) == []
     assert sorted(os.listdir(out.parent)) == [".out.fieldeval-lock", "out"]
     if point != "cache_save":   # the cache came through every kill (moved back where needed)
         assert all(m["performance"]["stages_from_cache"].values()), m["performance"]["stages_from_cache"]
-    assert all(run_log(E1, out)["performance"]["stages_from_cache"].values())
+    assert all(run_log(E1, out).metrics["performance"]["stages_from_cache"].values())

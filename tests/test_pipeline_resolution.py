@@ -100,7 +100,7 @@ def test_manifest_records_the_resolved_shipped_pipeline(in_tmp):
     from fieldeval.run import run_log
 
     log = ROOT / "sample_logs" / "zhou2021_E2.mcap"
-    m = run_log(log, in_tmp / "out")
+    m = run_log(log, in_tmp / "out").metrics
     manifest = json.loads((in_tmp / "out" / "manifest.json").read_text())
     sha = hashlib.sha256(SHIPPED.read_bytes()).hexdigest()
     assert manifest["pipeline"]["path"] == str(SHIPPED)

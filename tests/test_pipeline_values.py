@@ -117,7 +117,7 @@ def _fit_pipeline(tmp_path: Path, fit_text: str | bytes, section: str = "actuate
 @pytest.mark.parametrize("section", ["schedule", "actuate"])
 def test_a_sound_fit_sets_the_timing(tmp_path, section):
     path, _ = _fit_pipeline(tmp_path, json.dumps(_fit(45.0, 30.0)), section)
-    cfg = load_pipeline(path)
+    cfg = load_pipeline(path).to_dict()
     assert cfg[section]["valve_open_s"] == pytest.approx(0.045, abs=1e-15)
     assert cfg[section]["valve_close_s"] == pytest.approx(0.030, abs=1e-15)
 

@@ -48,7 +48,7 @@ def real(tmp_path_factory):
     d = tmp_path_factory.mktemp("real_log")
     log = realfield.write_tobacco_log(d / "tobacco_real.mcap")
     (d / "weedy.toml").write_text(weedy_field_pipeline())
-    metrics = run_log(log.path, d / "out", pipeline=str(d / "weedy.toml"))
+    metrics = run_log(log.path, d / "out", pipeline=str(d / "weedy.toml")).metrics
     tables = {p.name.removesuffix(".parquet"): pd.read_parquet(p) for p in (d / "out" / "tables").glob("*.parquet")}
     pipe = tomllib.loads((d / "weedy.toml").read_text())
     return log, metrics, tables, pipe

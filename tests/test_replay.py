@@ -32,7 +32,7 @@ def e1_runs(tmp_path_factory):
     d = tmp_path_factory.mktemp("e1")
     run_log(E1, d / "a")
     run_log(E1, d / "b")
-    warm = run_log(E1, d / "a2", cache_dir=d / "a" / ".fieldeval-cache")
+    warm = run_log(E1, d / "a2", cache_dir=d / "a" / ".fieldeval-cache").metrics
     return d, warm
 
 
@@ -60,7 +60,7 @@ def test_changing_an_evaluation_parameter_reruns_only_evaluate(tmp_path, e1_runs
     text = (Path(__file__).resolve().parent.parent / "pipelines" / "zhou2021.toml").read_text()
     pipe.write_text(text.replace("bootstrap_samples = 2000", "bootstrap_samples = 500"))
     shutil.copytree(d / "a" / ".fieldeval-cache", tmp_path / "cache")
-    m = run_log(E1, tmp_path / "out", pipeline=str(pipe), cache_dir=tmp_path / "cache")
+    m = run_log(E1, tmp_path / "out", pipeline=str(pipe), cache_dir=tmp_path / "cache").metrics
     cached = m["performance"]["stages_from_cache"]
     assert cached.pop("evaluate") is False
     assert all(cached.values()), cached
@@ -73,7 +73,7 @@ def test_bag_formats_give_identical_results(tmp_path, e1_runs, target):
         bag = convert_log(E1, tmp_path / target)
     else:
         bag = convert_log(E1, tmp_path / target, storage=target.split("_")[1])
-    m = run_log(bag, tmp_path / "out", pipeline="zhou2021")
+    m = run_log(bag, tmp_path / "out", pipeline="zhou2021").metrics
     ref = deterministic_part(d / "a" / "metrics.json")
     got = deterministic_part(tmp_path / "out" / "metrics.json")
     for m_ in (ref, got):
@@ -88,7 +88,7 @@ def test_replay_against_simulator_truth(tmp_path, name):
     """Properties that must hold on every sample log, checked against what the simulator
     wrote: every plant registered once, the footprint model reproduces the true stains of
     the recorded commands, the replay sprays nearly every plant and saves chemical."""
-    m = run_log(SAMPLES / f"{name}.mcap", tmp_path)
+    m = run_log(SAMPLES / f"{name}.mcap", tmp_path).metrics
     truth = pd.read_parquet(tmp_path / "tables" / "read.gt_plants.parquet")
     reg = m["registration"]
     assert reg["n_true_plants"] == len(truth)

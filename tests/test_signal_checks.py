@@ -11,6 +11,7 @@ zhou2021_E1 (bad samples inserted message by message) must give the same metrics
 from __future__ import annotations
 
 import copy
+import dataclasses
 import itertools
 import math
 import struct
@@ -248,9 +249,7 @@ def test_valve_state_count_must_match_the_pipeline(tmp_path, n_states):
 
 
 def test_three_nozzle_pipeline_on_a_four_valve_log(tmp_path):
-    cfg = copy.deepcopy(CFG)
-    cfg["rig"]["nozzle_x_m"] = [-0.25, 0.0, 0.25]
-    cfg["_n_nozzles"] = 3
+    cfg = dataclasses.replace(CFG, rig=dataclasses.replace(CFG.rig, nozzle_x_m=(-0.25, 0.0, 0.25)))
     with pytest.raises(FieldevalError, match="expected 3 valve states .* got 4"):
         _read(make_tiny_log(10), tmp_path / "v.mcap", cfg)
 
@@ -400,7 +399,7 @@ def e1_pair(tmp_path_factory):
     d = tmp_path_factory.mktemp("hostile")
     bad = d / "zhou2021_E1_hostile.mcap"
     rewrite_mcap(SAMPLES / "zhou2021_E1.mcap", bad, _hostile_extras)
-    return run_log(SAMPLES / "zhou2021_E1.mcap", d / "clean"), run_log(bad, d / "bad")
+    return run_log(SAMPLES / "zhou2021_E1.mcap", d / "clean").metrics, run_log(bad, d / "bad").metrics
 
 
 def test_hostile_e1_gives_the_metrics_of_e1(e1_pair):

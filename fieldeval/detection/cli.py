@@ -137,7 +137,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         section = None
         if args.pipeline:
             from ..config import load_pipeline, resolve_pipeline_path
-            section = load_pipeline(resolve_pipeline_path(args.pipeline))["detect"]
+            section = load_pipeline(resolve_pipeline_path(args.pipeline)).detect.to_dict()
         if not (math.isfinite(args.mm_per_px) and args.mm_per_px > 0):
             raise FieldevalError(f"--mm-per-px must be a positive number, got {args.mm_per_px}")
         det = classical(args.detector, section, metres_per_px=args.mm_per_px / 1000.0)

@@ -62,7 +62,7 @@ def write_table5(logs: dict[str, Path], out_dir: Path, timings: bool = False) ->
 
     paths = list(logs.values())
     with open_log(paths[0]) as log:
-        section = load_pipeline(pipeline_for_log(log, None))["detect"]
+        section = load_pipeline(pipeline_for_log(log, None)).detect.to_dict()
     rows, fps_rows = table5_rows(paths, section, fps=timings)
     n = len(paths)
     written = list(write_table(rows, COLUMNS, out_dir, "table5", float_digits={"*": 3},

@@ -14,20 +14,8 @@ import numpy as np
 import pandas as pd
 
 from ..errors import FieldevalError
+from ..sections import DEFAULT_TOPICS
 from .reader import Log
-
-DEFAULT_TOPICS: dict[str, str] = {
-    "frames": "/camera/image/compressed",
-    "camera_info": "/camera/camera_info",
-    "wheels": "/wheel/joint_states",
-    "pressure": "/boom/pressure",
-    "pump": "/pump/command",
-    "valves": "/valves/command",
-    "gt_plants": "/ground_truth/plants",
-    "gt_boxes": "/ground_truth/boxes",
-    "gt_pose": "/ground_truth/boom_pose",
-    "gt_stains": "/ground_truth/stains",
-}
 
 COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
 IMAGE = "sensor_msgs/msg/Image"

@@ -25,7 +25,7 @@ import numpy as np
 import pandas as pd
 
 from ..errors import FieldevalError
-from ..run import run_log
+from ..run import RunOutcome, run_log
 from .figures import plot_deviation_boxes, plot_volume
 from .tables import (TABLE1_COLUMNS, COMPARISON_COLUMNS, run_summary_rows, write_table, write_tables_json,
                      zhou_table1_comparison, zhou_table1_rows)
@@ -77,7 +77,7 @@ def _say(progress: bool, text: str) -> None:
         print(f"  {text}", file=sys.stderr, flush=True)
 
 
-def _run_all(logs: dict[str, Path], runs_dir: Path, progress: bool) -> dict[str, tuple[dict, Path]]:
+def _run_all(logs: dict[str, Path], runs_dir: Path, progress: bool) -> dict[str, RunOutcome]:
     """Replay each log into ``runs_dir/<log name>`` with that folder's own stage cache, as
     ``fieldeval run LOGS --out runs_dir`` does (so an earlier run there is reused)."""
     out = {}
@@ -88,11 +88,11 @@ def _run_all(logs: dict[str, Path], runs_dir: Path, progress: bool) -> dict[str,
     for (name, log), run_dir in zip(logs.items(), dirs):
         _say(progress, f"[{log.name}] {name}: replaying into {run_dir} ...")
         t0 = time.perf_counter()
-        m = run_log(log, run_dir)
-        cached = m.get("performance", {}).get("stages_from_cache", {})
+        run = run_log(log, run_dir)
+        cached = run.metrics["performance"]["stages_from_cache"]
         _say(progress, f"[{log.name}] {name}: done in {time.perf_counter() - t0:.1f} s "
                        f"({sum(cached.values())} of {len(cached)} stages from the cache)")
-        out[name] = (m, run_dir)
+        out[name] = run
     return out
 
 
@@ -100,8 +100,9 @@ def _stem(log: Path) -> str:
     return log.name.removesuffix(".mcap").removesuffix(".bag")
 
 
-def _table(path: Path) -> pd.DataFrame | None:
-    return pd.read_parquet(path) if path.is_file() else None
+def _table(run: RunOutcome, name: str) -> pd.DataFrame | None:
+    """The run's table ``stage.table``, None when the run did not make one."""
+    return run.table(name) if name in run.table_files else None
 
 
 def m_hydraulic(metrics: dict) -> bool:
@@ -136,10 +137,10 @@ def _max_error_note(devs: dict[str, pd.DataFrame]) -> str:
 def zhou2021(out_dir: Path, logs: list[str] | None, runs_dir: Path, progress: bool,
              timings: bool = False) -> list[Path]:
     runs = _run_all(_logs_for("zhou2021", logs), runs_dir, progress)
-    metrics = {name: m for name, (m, _) in runs.items()}
+    metrics = {name: run.metrics for name, run in runs.items()}
     devs = {}
-    for name, (_, run_dir) in runs.items():
-        dev = _table(run_dir / "tables" / "evaluate.plant_deviations.parquet")
+    for name, run in runs.items():
+        dev = _table(run, "evaluate.plant_deviations")
         if dev is not None:   # the population of Table 1: evaluated plants with a band of their own
             devs[name] = dev[dev["evaluated"] & (dev["n_plants_in_group"] <= 1)]
     stats_note = (f"AE: mean |d|, ME: maximum |d|, RMSE: root mean square of d, ci80 / ci95: the central "
@@ -179,10 +180,10 @@ def zhou2021(out_dir: Path, logs: list[str] | None, runs_dir: Path, progress: bo
     written.append(write_tables_json(tables, out_dir / "tables.json"))
 
     flows = {}
-    for name, (_, run_dir) in runs.items():
-        flow = _table(run_dir / "tables" / "control.flow.parquet")  # the model behind chemical.saving
-        if flow is None or m_hydraulic(runs[name][0]) is False:
-            flow = _table(run_dir / "tables" / "actuate.flow.parquet")
+    for name, run in runs.items():
+        flow = _table(run, "control.flow")  # the model behind chemical.saving
+        if flow is None or m_hydraulic(run.metrics) is False:
+            flow = _table(run, "actuate.flow")
         if flow is not None:
             flows[name] = pd.DataFrame({"t_s": (flow["t_ns"] - flow["t_ns"].iloc[0]) / 1e9,
                                         "target_lpm": flow["target_lpm"], "broadcast_lpm": flow["broadcast_lpm"]})
@@ -237,7 +238,7 @@ def nasir2023(out_dir: Path, logs: list[str] | None, runs_dir: Path, progress: b
 
     chosen = _logs_for("nasir2023", logs)
     runs = _run_all(chosen, runs_dir, progress)
-    metrics = {name: m for name, (m, _) in runs.items()}
+    metrics = {name: run.metrics for name, run in runs.items()}
     tables = {"summary": _summary_rows("nasir2023", metrics)}
     which = ("the tobacco sample log (nasir2023_tobacco.mcap)" if not logs
              else "the log(s) " + ", ".join(p.name for p in chosen.values()))

@@ -9,11 +9,9 @@ are scenario parameters (scenarios.py), close to but not equal to these.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass
 
 from ..errors import FieldevalError
-from ..logs.roles import DEFAULT_TOPICS
 from ..resources import pipelines_dir
 
 
@@ -55,44 +53,37 @@ class Rig:
 
 
 def load_rig(pipeline_file: str) -> Rig:
-    """Read ``pipelines/<pipeline_file>``; a missing file or key is a FieldevalError."""
+    """The rig of ``pipelines/<pipeline_file>``, read (and checked against the schema) by
+    :func:`fieldeval.config.load_pipeline`, the one reader of pipeline files."""
+    from ..config import load_pipeline
+
     path = pipelines_dir() / pipeline_file
     if not path.is_file():
         raise FieldevalError(f"pipeline file {path} not found (the simulator reads its rig from it)")
-    with open(path, "rb") as f:
-        cfg = tomllib.load(f)
-
-    def get(section: str, key: str):
-        try:
-            return cfg[section][key]
-        except KeyError:
-            raise FieldevalError(f"{path}: missing [{section}] {key}, which the simulator needs") from None
-
-    joints = tuple(cfg.get("rig", {}).get("wheel_joints", ["wheel_left_joint", "wheel_right_joint"]))
-    if len(joints) != 2:
-        raise FieldevalError(f"{path}: [rig] wheel_joints must name two joints, got {list(joints)}")
+    cfg = load_pipeline(path)
+    rig, sch, act = cfg.rig, cfg.schedule, cfg.actuate
     return Rig(
         pipeline_file=pipeline_file,
-        camera_height_m=float(get("rig", "camera_height_m")),
-        camera_tilt_rad=math.radians(float(get("rig", "camera_tilt_deg"))),
-        camera_x_m=float(cfg["rig"].get("camera_x_m", 0.0)),
-        camera_y_m=float(get("rig", "camera_y_m")),
-        nozzle_x_m=tuple(float(x) for x in sorted(get("rig", "nozzle_x_m"))),
-        nozzle_height_m=float(get("rig", "nozzle_height_m")),
-        pattern_length_m=float(get("rig", "pattern_length_m")),
-        wheel_radius_m=float(get("rig", "wheel_radius_m")),
-        encoder_ticks_per_rev=int(get("rig", "encoder_ticks_per_rev")),
-        wheel_joints=joints,  # type: ignore[arg-type]
-        topics={**DEFAULT_TOPICS, **cfg.get("topics", {})},
-        schedule_model=str(get("schedule", "model")),
-        margin_m=float(get("schedule", "margin_m")),
-        trigger_line_frac=float(get("schedule", "trigger_line_frac")),
-        processing_time_s=float(get("schedule", "processing_time_s")),
-        command_latency_s=float(get("schedule", "command_latency_s")),
-        valve_open_s=float(get("schedule", "valve_open_s")),
-        valve_close_s=float(get("schedule", "valve_close_s")),
-        droplet_speed_m_s=float(get("schedule", "droplet_speed_m_s")),
-        speed_window_s=float(get("schedule", "speed_window_s")),
-        nozzle_flow_lpm=float(get("actuate", "nozzle_flow_lpm")),
-        nominal_pressure_pa=float(get("actuate", "nominal_pressure_pa")),
+        camera_height_m=float(rig.camera_height_m),
+        camera_tilt_rad=math.radians(float(rig.camera_tilt_deg)),
+        camera_x_m=float(rig.camera_x_m),
+        camera_y_m=float(rig.camera_y_m),
+        nozzle_x_m=tuple(float(x) for x in rig.nozzle_x_m),
+        nozzle_height_m=float(rig.nozzle_height_m),
+        pattern_length_m=float(rig.pattern_length_m),
+        wheel_radius_m=float(rig.wheel_radius_m),
+        encoder_ticks_per_rev=int(rig.encoder_ticks_per_rev),
+        wheel_joints=tuple(rig.wheel_joints),  # type: ignore[arg-type]
+        topics=cfg.topics.to_dict(),
+        schedule_model=sch.model,
+        margin_m=float(sch.margin_m),
+        trigger_line_frac=float(sch.trigger_line_frac),
+        processing_time_s=float(sch.processing_time_s),
+        command_latency_s=float(sch.command_latency_s),
+        valve_open_s=float(sch.valve_open_s),
+        valve_close_s=float(sch.valve_close_s),
+        droplet_speed_m_s=float(sch.droplet_speed_m_s),
+        speed_window_s=float(sch.speed_window_s),
+        nozzle_flow_lpm=float(act.nozzle_flow_lpm),
+        nominal_pressure_pa=float(act.nominal_pressure_pa),
     )

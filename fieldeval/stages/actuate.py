@@ -20,13 +20,14 @@ import pandas as pd
 
 from ..hydraulics.replay import grid_points
 from ..pipeline import stage
+from ..sections import Actuate, Pipeline
 from ..units import NS
 
 
-def valve_events(intervals: pd.DataFrame, p: dict) -> pd.DataFrame:
+def valve_events(intervals: pd.DataFrame, p: Actuate) -> pd.DataFrame:
     """Full-flow intervals at the nozzle: ``nozzle, t_on_ns, t_off_ns`` (dropped if empty)."""
-    t_on = intervals["t_open_ns"].to_numpy("int64") + round((p["command_latency_s"] + p["valve_open_s"]) * NS)
-    t_off = intervals["t_close_ns"].to_numpy("int64") + round((p["command_latency_s"] + p["valve_close_s"]) * NS)
+    t_on = intervals["t_open_ns"].to_numpy("int64") + round((p.command_latency_s + p.valve_open_s) * NS)
+    t_off = intervals["t_close_ns"].to_numpy("int64") + round((p.command_latency_s + p.valve_close_s) * NS)
     ev = pd.DataFrame({"nozzle": intervals["nozzle"].to_numpy("int64"), "t_on_ns": t_on, "t_off_ns": t_off})
     return ev[ev["t_off_ns"] > ev["t_on_ns"]].reset_index(drop=True)
 
@@ -48,20 +49,20 @@ def orifice_flow_lpm(pressure_pa: np.ndarray, q_nominal_lpm: float, p_nominal_pa
     return q_nominal_lpm * np.sqrt(np.clip(np.asarray(pressure_pa, float), 0.0, None) / p_nominal_pa)
 
 
-def flow_series(events: pd.DataFrame, n_nozzles: int, pressure: pd.DataFrame | None, p: dict,
+def flow_series(events: pd.DataFrame, n_nozzles: int, pressure: pd.DataFrame | None, p: Actuate,
                 t_start_ns: int, t_end_ns: int) -> pd.DataFrame:
     """Flow on a regular grid: targeted (open nozzles) and broadcast (all nozzles) in l/min.
 
     Broadcast spraying = every nozzle open over the same stretch, at the same pressure.
     """
-    step = int(round(NS / p["flow_grid_hz"]))
+    step = int(round(NS / p.flow_grid_hz))
     grid_points(t_start_ns, t_end_ns + step, step, "actuate flow series")
     t = np.arange(t_start_ns, t_end_ns + step, step, dtype=np.int64)
     if pressure is not None and len(pressure):
         pres = np.interp(t.astype(float), pressure["t_ns"].to_numpy(float), pressure["pressure_pa"].to_numpy(float))
     else:
-        pres = np.full(len(t), p["nominal_pressure_pa"])
-    q = orifice_flow_lpm(pres, p["nozzle_flow_lpm"], p["nominal_pressure_pa"])
+        pres = np.full(len(t), p.nominal_pressure_pa)
+    q = orifice_flow_lpm(pres, p.nozzle_flow_lpm, p.nominal_pressure_pa)
     n_open = np.zeros(len(t))
     for on, off in zip(events["t_on_ns"], events["t_off_ns"]):
         n_open += (t >= on) & (t < off)
@@ -69,7 +70,7 @@ def flow_series(events: pd.DataFrame, n_nozzles: int, pressure: pd.DataFrame | N
                          "target_lpm": n_open * q, "broadcast_lpm": n_nozzles * q})
 
 
-def event_volume_l(events: pd.DataFrame, pressure: pd.DataFrame | None, p: dict) -> np.ndarray:
+def event_volume_l(events: pd.DataFrame, pressure: pd.DataFrame | None, p: Actuate) -> np.ndarray:
     """Volume of each event (l): the orifice flow integrated over its open interval (1 ms steps)."""
     out = np.zeros(len(events))
     for k, (on, off) in enumerate(zip(events["t_on_ns"], events["t_off_ns"])):
@@ -78,20 +79,20 @@ def event_volume_l(events: pd.DataFrame, pressure: pd.DataFrame | None, p: dict)
         if pressure is not None and len(pressure):
             pres = np.interp(t, pressure["t_ns"].to_numpy(float), pressure["pressure_pa"].to_numpy(float))
         else:
-            pres = np.full(len(t), p["nominal_pressure_pa"])
-        q_l_per_s = orifice_flow_lpm(pres, p["nozzle_flow_lpm"], p["nominal_pressure_pa"]) / 60.0
+            pres = np.full(len(t), p.nominal_pressure_pa)
+        q_l_per_s = orifice_flow_lpm(pres, p.nozzle_flow_lpm, p.nominal_pressure_pa) / 60.0
         out[k] = np.trapezoid(q_l_per_s, t / NS)
     return out
 
 
 @stage(version=2, sections=("rig", "actuate"))
-def actuate(schedule: dict, read: dict, localize: dict, cfg) -> dict:
+def actuate(schedule: dict, read: dict, localize: dict, cfg: Pipeline) -> dict:
     """Valve events and volumes for the replay (``events``) and the recorded commands
     (``recorded_events``), both inside the pose span, the flow series of the replay over
     the spraying stretch, and what the span cut (``summary``)."""
-    p = cfg["actuate"]
+    p = cfg.actuate
     pressure = read.get("pressure")
-    flight_s = cfg["rig"]["nozzle_height_m"] / p["droplet_speed_m_s"]
+    flight_s = cfg.rig.nozzle_height_m / p.droplet_speed_m_s
     events, summary = clip_events_to_span(valve_events(schedule["intervals"], p), localize["span"], flight_s)
     events["volume_l"] = event_volume_l(events, pressure, p)
     out = {"events": events}
@@ -101,7 +102,7 @@ def actuate(schedule: dict, read: dict, localize: dict, cfg) -> dict:
         out["recorded_events"] = rec
         summary["recorded"] = rec_summary
     if len(events):
-        out["flow"] = flow_series(events, cfg["_n_nozzles"], pressure, p,
+        out["flow"] = flow_series(events, cfg.rig.n_nozzles, pressure, p,
                                   int(events["t_on_ns"].min()), int(events["t_off_ns"].max()))
     out["summary"] = summary
     return out

@@ -18,6 +18,7 @@ import pandas as pd
 
 from ..hydraulics import boom, replay
 from ..pipeline import stage
+from ..sections import Pipeline
 from ..units import NS
 
 
@@ -35,36 +36,36 @@ def intervals_to_states(intervals: pd.DataFrame, n_nozzles: int) -> pd.DataFrame
     return pd.DataFrame(table)
 
 
-def boom_params(cfg: dict) -> boom.BoomParams:
-    act, c = cfg["actuate"], cfg["control"]
-    params = boom.params_for_rig(cfg["_n_nozzles"], act["nozzle_flow_lpm"], act["nominal_pressure_pa"]).with_(
-        valve_latency_s=act["command_latency_s"], valve_open_s=act["valve_open_s"], valve_close_s=act["valve_close_s"])
-    if "relief_crack_frac" in c:
-        params = boom.with_relief(params, act["nominal_pressure_pa"], c["relief_crack_frac"], c["relief_nozzles"])
+def boom_params(cfg: Pipeline) -> boom.BoomParams:
+    act, c = cfg.actuate, cfg.control
+    params = boom.params_for_rig(cfg.rig.n_nozzles, act.nozzle_flow_lpm, act.nominal_pressure_pa).with_(
+        valve_latency_s=act.command_latency_s, valve_open_s=act.valve_open_s, valve_close_s=act.valve_close_s)
+    if c.relief_crack_frac is not None:
+        params = boom.with_relief(params, act.nominal_pressure_pa, c.relief_crack_frac, c.relief_nozzles)
     return params
 
 
 @stage(version=1, sections=("pipeline", "rig", "actuate", "control"))
-def control(read: dict, schedule: dict, cfg) -> dict:
+def control(read: dict, schedule: dict, cfg: Pipeline) -> dict:
     """``metrics``: the control section of metrics.json with the replay's hydraulic volume;
     ``flow``: the targeted and broadcast flow through the hydraulics over time (Fig 16)."""
-    c = cfg["control"]
-    if not c["enabled"]:
+    c = cfg.control
+    if not c.enabled:
         return {"metrics": {"available": False, "reason": "[control].enabled = false"}}
     params = boom_params(cfg)
-    p_ref = float(c.get("p_ref_pa") or cfg["actuate"]["nominal_pressure_pa"])
-    seed = int(cfg["pipeline"]["seed"])
+    p_ref = float(c.p_ref_pa or cfg.actuate.nominal_pressure_pa)
+    seed = int(cfg.info.seed)
     metrics = replay.control_metrics(read.get("pressure"), read.get("valves"), p_ref, params,
-                                     controllers=tuple(c["controllers"]), seed=seed)
+                                     controllers=tuple(c.controllers), seed=seed)
     intervals = schedule["intervals"]
     out: dict = {"metrics": metrics}
     if len(intervals):
         # broadcast over the same stretch as the orifice model: from the first command until
         # the last valve has closed (last close + t_e + Y2), not a second beyond it
-        act = cfg["actuate"]
-        t_end_ns = int(intervals["t_close_ns"].max()) + round((act["command_latency_s"] + act["valve_close_s"]) * NS)
-        volume = replay.sprayed_volume_l(intervals_to_states(intervals, cfg["_n_nozzles"]), p_ref, params,
-                                         controller=c["volume_controller"], t_end_ns=t_end_ns, seed=seed)
+        act = cfg.actuate
+        t_end_ns = int(intervals["t_close_ns"].max()) + round((act.command_latency_s + act.valve_close_s) * NS)
+        volume = replay.sprayed_volume_l(intervals_to_states(intervals, cfg.rig.n_nozzles), p_ref, params,
+                                         controller=c.volume_controller, t_end_ns=t_end_ns, seed=seed)
         out["flow"] = volume.pop("flow")
-        metrics["replayed_volume"] = {**volume, "controller": c["volume_controller"]}
+        metrics["replayed_volume"] = {**volume, "controller": c.volume_controller}
     return out

@@ -12,6 +12,7 @@ import numpy as np
 import pandas as pd
 
 from ..pipeline import stage
+from ..sections import Pipeline
 
 
 def pair_bands_with_plants(bands: pd.DataFrame, plants: pd.DataFrame) -> pd.DataFrame:
@@ -26,9 +27,9 @@ def pair_bands_with_plants(bands: pd.DataFrame, plants: pd.DataFrame) -> pd.Data
 
 
 @stage(version=1, sections=("pipeline", "rig", "deposition"))
-def deposition(footprint: dict, read: dict, localize: dict, cfg) -> dict:
-    p = cfg["deposition"]
-    if not p["enabled"]:
+def deposition(footprint: dict, read: dict, localize: dict, cfg: Pipeline) -> dict:
+    p = cfg.deposition
+    if not p.enabled:
         return {"metrics": {"available": False, "reason": "[deposition].enabled = false"}}
     if "gt_plants" not in read:
         return {"metrics": {"available": False, "reason": "needs ground-truth plant extents (role gt_plants)"}}
@@ -37,9 +38,9 @@ def deposition(footprint: dict, read: dict, localize: dict, cfg) -> dict:
     events = pair_bands_with_plants(footprint["bands"], read["gt_plants"])
     odo = localize["odometry"]
     speed = float((odo["s_m"].iloc[-1] - odo["s_m"].iloc[0]) / max((odo["t_ns"].iloc[-1] - odo["t_ns"].iloc[0]) / 1e9, 1e-9))
-    out = deposition_for_events(events, read["gt_plants"], nozzle_height_m=cfg["rig"]["nozzle_height_m"],
-                                speed_m_s=speed, droplets_per_step=int(p["droplets_per_step"]),
-                                seed=int(cfg["pipeline"]["seed"]))
+    out = deposition_for_events(events, read["gt_plants"], nozzle_height_m=cfg.rig.nozzle_height_m,
+                                speed_m_s=speed, droplets_per_step=int(p.droplets_per_step),
+                                seed=int(cfg.info.seed))
     per_event = pd.DataFrame(out.pop("per_event"))
     out["speed_m_s"] = speed
     return {"metrics": out, "per_event": per_event}

@@ -14,6 +14,7 @@ import pandas as pd
 
 from ..evaluation import agreement, coverage, detection, deviation, stats
 from ..pipeline import stage
+from ..sections import Actuate, Pipeline
 from ..units import NS
 from .actuate import event_volume_l
 from .footprint import boom_track
@@ -23,7 +24,7 @@ def _unavailable(reason: str) -> dict:
     return {"available": False, "reason": reason}
 
 
-def chemical(actuate: dict, read: dict, p: dict, n_nozzles: int) -> dict:
+def chemical(actuate: dict, read: dict, p: Actuate, n_nozzles: int) -> dict:
     """Targeted volume (sum of the replayed events) versus broadcast spraying: every nozzle
     open over the same stretch (first flow-on to last flow-off), same pressure."""
     events = actuate["events"]
@@ -157,17 +158,17 @@ def onboard_truth(plants: pd.DataFrame, stains: pd.DataFrame, evaluated: np.ndar
     return spray_accuracy(plants, bands, evaluated, seed, n_boot)[1]
 
 
-def plant_coverage(read: dict, detect: dict, localize: dict, cfg: dict) -> pd.DataFrame:
+def plant_coverage(read: dict, detect: dict, localize: dict, cfg: Pipeline) -> pd.DataFrame:
     """Which surveyed plants this log can judge (:mod:`fieldeval.evaluation.coverage`), on the
     boom track the footprint uses (true pose, or the odometry as the field frame)."""
-    _, t, y, _ = boom_track(read, localize, cfg["rig"]["nozzle_height_m"])
+    _, t, y, _ = boom_track(read, localize, cfg.rig.nozzle_height_m)
     pose = read.get("gt_pose")
     x = pose["x_m"].to_numpy(float) if pose is not None and len(pose) >= 2 else np.zeros(len(t))
     frames = detect["frames"]
     lost = (read.get("damage") or {}).get("time_ranges_lost_ns", [])
     return coverage.plant_coverage(read["gt_plants"], t, y, x, localize["span"],
                                    frames.loc[frames["status"] == "ok", "stamp_ns"].to_numpy(),
-                                   localize["camera"], cfg["schedule"]["margin_m"], lost)
+                                   localize["camera"], cfg.schedule.margin_m, lost)
 
 
 def data_quality(read: dict, detect: dict, localize: dict, register: dict, schedule: dict, actuate: dict) -> dict:
@@ -192,10 +193,10 @@ def data_quality(read: dict, detect: dict, localize: dict, register: dict, sched
 
 @stage(version=2, sections=("pipeline", "rig", "schedule", "actuate", "evaluate"))
 def evaluate(read: dict, detect: dict, localize: dict, register: dict, schedule: dict, actuate: dict,
-             footprint: dict, control: dict, deposition: dict, cfg) -> dict:
+             footprint: dict, control: dict, deposition: dict, cfg: Pipeline) -> dict:
     """``metrics`` (the deterministic part of metrics.json) and ``plant_deviations``."""
-    p = cfg["evaluate"]
-    seed = int(cfg["pipeline"]["seed"])
+    p = cfg.evaluate
+    seed = int(cfg.info.seed)
     metrics: dict = {}
     out: dict = {}
     if "gt_plants" in read:
@@ -203,7 +204,7 @@ def evaluate(read: dict, detect: dict, localize: dict, register: dict, schedule:
         metrics["coverage"] = coverage.coverage_summary(out["coverage"])
         evaluated = out["coverage"]["evaluated"].to_numpy(bool)
         out["plant_deviations"], accuracy = spray_accuracy(read["gt_plants"], footprint["bands"], evaluated,
-                                                           seed, p["bootstrap_samples"])
+                                                           seed, p.bootstrap_samples)
         metrics.update(accuracy)
         metrics["spray_deviation"]["pose_source"] = footprint["pose_source"]["source"]
     else:
@@ -211,9 +212,9 @@ def evaluate(read: dict, detect: dict, localize: dict, register: dict, schedule:
         metrics["spray_deviation"] = _unavailable(reason)
         metrics["correct_spray"] = _unavailable(reason)
         metrics["coverage"] = _unavailable(reason)
-    metrics["chemical"] = chemical(actuate, read, cfg["actuate"], cfg["_n_nozzles"])
+    metrics["chemical"] = chemical(actuate, read, cfg.actuate, cfg.rig.n_nozzles)
     hydraulic = control["metrics"].get("replayed_volume")
-    if cfg["actuate"]["volume_model"] == "hydraulics" and hydraulic and metrics["chemical"].get("available", True):
+    if cfg.actuate.volume_model == "hydraulics" and hydraulic and metrics["chemical"].get("available", True):
         orifice = metrics["chemical"]
         metrics["chemical"] = {**stats.chemical_saving(hydraulic["target_l"], hydraulic["broadcast_l"]),
                                "model": f"hydraulics ({hydraulic['controller']})", "orifice": orifice}
@@ -221,17 +222,17 @@ def evaluate(read: dict, detect: dict, localize: dict, register: dict, schedule:
         metrics["chemical"]["model"] = "orifice at the recorded pressure"
     metrics["control"] = control["metrics"]
     metrics["deposition"] = deposition["metrics"]
-    metrics["detection"] = detection_quality(detect, read, p["detection_iou"])
+    metrics["detection"] = detection_quality(detect, read, p.detection_iou)
     if "recorded_intervals" in read:
         metrics["command_agreement"] = agreement.command_agreement(
-            read["recorded_intervals"], schedule["intervals"], tolerance_s=p["command_tolerance_s"])
+            read["recorded_intervals"], schedule["intervals"], tolerance_s=p.command_tolerance_s)
     else:
         metrics["command_agreement"] = _unavailable("the log has no recorded valve commands (role valves)")
     if "gt_stains" in read and "recorded_bands" in footprint:
         metrics["footprint_check"] = stains_check(footprint["recorded_bands"], read["gt_stains"])
     if "gt_stains" in read and "gt_plants" in read:
         metrics["onboard"] = onboard_truth(read["gt_plants"], read["gt_stains"], evaluated, seed,
-                                           p["bootstrap_samples"])
+                                           p.bootstrap_samples)
     if "gt_plants" in read:
         metrics["registration"] = registration_quality(register["plants"], localize["odometry"],
                                                        read["gt_plants"], read.get("gt_pose"))

@@ -13,6 +13,7 @@ import numpy as np
 import pandas as pd
 
 from ..pipeline import stage
+from ..sections import Pipeline
 from ..units import NS
 
 
@@ -42,11 +43,11 @@ def boom_track(read: dict, localize: dict, nozzle_height_m: float) -> tuple[str,
 
 
 @stage(version=1, sections=("rig", "actuate"))
-def footprint(actuate: dict, read: dict, localize: dict, cfg) -> dict:
+def footprint(actuate: dict, read: dict, localize: dict, cfg: Pipeline) -> dict:
     """Bands of the replay (``bands``) and of the recorded commands (``recorded_bands``)."""
-    rig = cfg["rig"]
-    source, t, y, z = boom_track(read, localize, rig["nozzle_height_m"])
-    args = (t, y, z, rig["pattern_length_m"], cfg["actuate"]["droplet_speed_m_s"])
+    rig = cfg.rig
+    source, t, y, z = boom_track(read, localize, rig.nozzle_height_m)
+    args = (t, y, z, rig.pattern_length_m, cfg.actuate.droplet_speed_m_s)
     out = {"bands": bands(actuate["events"], *args), "pose_source": {"source": source}}
     if "recorded_events" in actuate:
         out["recorded_bands"] = bands(actuate["recorded_events"], *args)

@@ -14,6 +14,7 @@ import pandas as pd
 from .. import geometry
 from ..errors import FieldevalError
 from ..pipeline import stage
+from ..sections import Pipeline
 
 
 def odometry(wheels: pd.DataFrame, wheel_radius_m: float) -> pd.DataFrame:
@@ -59,20 +60,26 @@ def speed_at(odo: pd.DataFrame, t_ns, window_s: float) -> np.ndarray:
     return np.where(unknown, np.nan, v)
 
 
-def ground_to_image(cfg: dict, K: np.ndarray) -> np.ndarray:
+def ground_to_image(cfg: Pipeline, K: np.ndarray) -> np.ndarray:
     """3x3 homography [u, v, 1] ~ H [x, y, 1] from the ground (vehicle frame, m) to the image
     (px) of the pipeline's camera model: Nasir Eq 1-5, or Zhou's constant scale r_p."""
-    rig, loc = cfg["rig"], cfg["localize"]
-    if loc["camera_model"] == "pixel_per_mm":
-        k = loc["pixels_per_mm"] * 1000.0   # px per m
-        return np.array([[k, 0.0, K[0, 2] - k * rig["camera_x_m"]],
-                         [0.0, -k, K[1, 2] + k * rig["camera_y_m"]], [0.0, 0.0, 1.0]])
-    R = geometry.camera_rotation(np.radians(rig["camera_tilt_deg"]))
-    C = geometry.camera_centre(rig["camera_height_m"], rig["camera_x_m"], rig["camera_y_m"])
+    rig, loc = cfg.rig, cfg.localize
+    if loc.camera_model == "pixel_per_mm":
+        k = _pixels_per_mm(cfg) * 1000.0   # px per m
+        return np.array([[k, 0.0, K[0, 2] - k * rig.camera_x_m],
+                         [0.0, -k, K[1, 2] + k * rig.camera_y_m], [0.0, 0.0, 1.0]])
+    R = geometry.camera_rotation(np.radians(rig.camera_tilt_deg))
+    C = geometry.camera_centre(rig.camera_height_m, rig.camera_x_m, rig.camera_y_m)
     return geometry.ground_to_image_homography(K, R, C)
 
 
-def camera_view_m(cfg: dict, K: np.ndarray, width_px: int, height_px: int) -> dict[str, float]:
+def _pixels_per_mm(cfg: Pipeline) -> float:
+    if cfg.localize.pixels_per_mm is None:
+        raise FieldevalError("[localize].camera_model = 'pixel_per_mm' needs [localize].pixels_per_mm")
+    return cfg.localize.pixels_per_mm
+
+
+def camera_view_m(cfg: Pipeline, K: np.ndarray, width_px: int, height_px: int) -> dict[str, float]:
     """The hull of the ground the camera sees, relative to the boom (vehicle frame, m)."""
     image = pd.DataFrame({"x_min_px": [-0.5], "x_max_px": [width_px - 0.5],
                           "y_min_px": [-0.5], "y_max_px": [height_px - 0.5]})
@@ -80,36 +87,34 @@ def camera_view_m(cfg: dict, K: np.ndarray, width_px: int, height_px: int) -> di
     return {k: float(g[k]) for k in ("x_min_m", "x_max_m", "y_near_m", "y_far_m")}
 
 
-def camera_intrinsics(cfg: dict, camera_info: dict | None) -> tuple[np.ndarray, int, int]:
+def camera_intrinsics(cfg: Pipeline, camera_info: dict | None) -> tuple[np.ndarray, int, int]:
     """K and image size: ``[rig].camera_matrix`` if given, else the log's CameraInfo."""
-    rig = cfg["rig"]
-    if "camera_matrix" in rig:
-        fx, fy, cx, cy = rig["camera_matrix"]
-        w, h = rig.get("image_size_px", [int(2 * cx + 1), int(2 * cy + 1)])
+    rig = cfg.rig
+    if rig.camera_matrix is not None:
+        fx, fy, cx, cy = rig.camera_matrix
+        w, h = rig.image_size_px or (int(2 * cx + 1), int(2 * cy + 1))
         return geometry.intrinsic_matrix(fx, fy, cx, cy), int(w), int(h)
     if not camera_info:
-        raise FieldevalError("no camera intrinsics: the log has no camera_info topic "
-                             f"({cfg['topics']['camera_info']}) and the pipeline sets no [rig].camera_matrix")
+        raise FieldevalError("no camera intrinsics: the log has no CameraInfo message on the pipeline's "
+                             "[topics].camera_info topic and the pipeline sets no [rig].camera_matrix")
     ci = camera_info
     return geometry.intrinsic_matrix(ci["fx"], ci["fy"], ci["cx"], ci["cy"]), int(ci["width"]), int(ci["height"])
 
 
-def boxes_to_vehicle_frame(det: pd.DataFrame, cfg: dict, K: np.ndarray) -> pd.DataFrame:
+def boxes_to_vehicle_frame(det: pd.DataFrame, cfg: Pipeline, K: np.ndarray) -> pd.DataFrame:
     """Ground extents of the boxes relative to the boom: lateral x, along-track y (m).
 
     The four box corners are projected; the ground box is their axis-aligned hull.
     """
-    rig = cfg["rig"]
+    rig = cfg.rig
     u = det[["x_min_px", "x_max_px", "x_max_px", "x_min_px"]].to_numpy(float)
     v = det[["y_min_px", "y_min_px", "y_max_px", "y_max_px"]].to_numpy(float)
-    if cfg["localize"]["camera_model"] == "pixel_per_mm":
-        if "pixels_per_mm" not in cfg["localize"]:
-            raise FieldevalError("[localize].camera_model = 'pixel_per_mm' needs [localize].pixels_per_mm")
-        gx, gy = geometry.pixel_per_mm_to_ground(u, v, cfg["localize"]["pixels_per_mm"], K[0, 2], K[1, 2],
-                                                 rig["camera_x_m"], rig["camera_y_m"])
+    if cfg.localize.camera_model == "pixel_per_mm":
+        gx, gy = geometry.pixel_per_mm_to_ground(u, v, _pixels_per_mm(cfg), K[0, 2], K[1, 2],
+                                                 rig.camera_x_m, rig.camera_y_m)
     else:
-        R = geometry.camera_rotation(np.radians(rig["camera_tilt_deg"]))
-        C = geometry.camera_centre(rig["camera_height_m"], rig["camera_x_m"], rig["camera_y_m"])
+        R = geometry.camera_rotation(np.radians(rig.camera_tilt_deg))
+        C = geometry.camera_centre(rig.camera_height_m, rig.camera_x_m, rig.camera_y_m)
         gx, gy = geometry.pixel_to_ground(u, v, K, R, C)
     return pd.DataFrame({"x_min_m": gx.min(axis=1), "x_max_m": gx.max(axis=1),
                          "y_near_m": gy.min(axis=1), "y_far_m": gy.max(axis=1)})
@@ -128,17 +133,16 @@ def pose_span_ns(read: dict, odo: pd.DataFrame) -> dict[str, int]:
 
 
 @stage(version=2, sections=("rig", "localize", "detect", "schedule"))
-def localize(detect: dict, read: dict, cfg) -> dict:
+def localize(detect: dict, read: dict, cfg: Pipeline) -> dict:
     """Ground boxes of the detections in frames inside the encoder span (vehicle frame
     relative to the boom, and odometry frame ``s``), the odometry table ``s(t)``, the span
     in which the boom pose is known (``span``) and the camera's image size and ground view
     (``camera``)."""
-    rig = cfg["rig"]
-    odo = odometry(read["wheels"], rig["wheel_radius_m"])
+    odo = odometry(read["wheels"], cfg.rig.wheel_radius_m)
     K, width, height = camera_intrinsics(cfg, read.get("camera_info"))
     det = detect["detections"]
     ground = boxes_to_vehicle_frame(det, cfg, K)
-    border = cfg["detect"]["ignore_border_px"]
+    border = cfg.detect.ignore_border_px
     truncated = ((det["x_min_px"] <= border) | (det["y_min_px"] <= border)
                  | (det["x_max_px"] >= width - border) | (det["y_max_px"] >= height - border))
     s_boom = distance_at(odo, det["stamp_ns"])
@@ -152,7 +156,7 @@ def localize(detect: dict, read: dict, cfg) -> dict:
         "s_boom_m": s_boom,
         "s_near_m": s_boom + ground["y_near_m"].to_numpy(),
         "s_far_m": s_boom + ground["y_far_m"].to_numpy(),
-        "speed_m_s": speed_at(odo, det["stamp_ns"], cfg["schedule"]["speed_window_s"]),
+        "speed_m_s": speed_at(odo, det["stamp_ns"], cfg.schedule.speed_window_s),
     })
     first, last = encoder_span_ns(odo)
     stamps = out["stamp_ns"].to_numpy("int64")

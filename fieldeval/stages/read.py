@@ -7,6 +7,7 @@ import pandas as pd
 from ..logs import images, roles, signals
 from ..logs.ground_truth import read_gt_boxes, read_gt_plants, read_gt_stains
 from ..pipeline import stage
+from ..sections import Pipeline
 
 
 def valve_intervals(valves: pd.DataFrame, n_nozzles: int, end_ns: int) -> pd.DataFrame:
@@ -35,7 +36,7 @@ def valve_intervals(valves: pd.DataFrame, n_nozzles: int, end_ns: int) -> pd.Dat
 
 
 @stage(version=2, sections=("topics", "rig"))
-def read(log, cfg) -> dict:
+def read(log, cfg: Pipeline) -> dict:
     """Read wheels, pressure, pump, recorded valve commands, camera info and ground truth.
 
     Required roles: wheels. Optional roles come back as empty tables; ``roles_found``
@@ -47,19 +48,19 @@ def read(log, cfg) -> dict:
     included; empty when nothing was dropped. The recorded valve commands must carry one
     state per nozzle of ``[rig].nozzle_x_m``.
     """
-    topics = cfg["topics"]
+    topics = cfg.topics.to_dict()
     held = log.topics()
     present = {r: t if t and held[t].message_count > 0 else None for r, t in roles.resolve_roles(log, topics).items()}
     checks: signals.SignalChecks = {}
     out: dict = {"roles_found": {r: t is not None for r, t in sorted(present.items())}}
     roles.require(log, topics, "wheels")
-    out["wheels"] = signals.read_wheels(log, topics["wheels"], cfg["rig"]["wheel_joints"], checks=checks)
+    out["wheels"] = signals.read_wheels(log, topics["wheels"], list(cfg.rig.wheel_joints), checks=checks)
     checked = {"pressure": signals.read_pressure, "pump": signals.read_pump, "gt_pose": signals.read_gt_pose}
     for role, reader in checked.items():
         if present.get(role):
             out[role] = reader(log, topics[role], checks=checks)
     if present.get("valves"):
-        out["valves"] = signals.read_valves(log, topics["valves"], checks=checks, n_nozzles=cfg["_n_nozzles"])
+        out["valves"] = signals.read_valves(log, topics["valves"], checks=checks, n_nozzles=cfg.rig.n_nozzles)
     ground_truth = {"gt_plants": read_gt_plants, "gt_boxes": read_gt_boxes,
                     "gt_stains": read_gt_stains}
     for role, reader in ground_truth.items():
@@ -70,7 +71,7 @@ def read(log, cfg) -> dict:
     if present.get("frames"):
         images.frame_stamp_problems(log, topics["frames"], checks=checks)
     if "valves" in out:
-        out["recorded_intervals"] = valve_intervals(out["valves"], cfg["_n_nozzles"], int(log.end_ns or 0))
+        out["recorded_intervals"] = valve_intervals(out["valves"], cfg.rig.n_nozzles, int(log.end_ns or 0))
     out["topic_stats"] = roles.topic_stats(log, sorted(t for t in present.values() if t))
     out["signal_checks"] = {t: dict(sorted(r.items())) for t, r in sorted(checks.items())}
     damage = log.damage_report()   # what a salvaged log lost; container details only when damaged, so that

@@ -11,13 +11,16 @@ of the observations up to and including it, so the replay stays causal.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 import pandas as pd
 
 from ..pipeline import stage
+from ..sections import Pipeline
 
 
-def nozzle_for(x_m: np.ndarray, nozzle_x_m: list[float]) -> np.ndarray:
+def nozzle_for(x_m: np.ndarray, nozzle_x_m: Sequence[float]) -> np.ndarray:
     """Index of the nearest nozzle (Nasir Fig 4 zones)."""
     nz = np.asarray(nozzle_x_m, float)
     return np.abs(np.asarray(x_m, float)[:, None] - nz[None, :]).argmin(axis=1)
@@ -86,21 +89,21 @@ def _plant_record(obs: pd.DataFrame, trigger_line_px: float) -> dict:
 
 
 @stage(version=2, sections=("rig", "register", "schedule"))
-def register(localize: dict, cfg) -> dict:
+def register(localize: dict, cfg: Pipeline) -> dict:
     """Registered plants: ``plant_key`` (0..n-1 in order of first sight), extents in the
     odometry frame, nozzle, and the trigger observation."""
     gd = localize["ground_detections"]
-    params = cfg["register"]
+    params = cfg.register
     cols = ["plant_key", "nozzle", "n_observations", "n_untruncated", "first_frame", "last_frame",
             "trigger_frame", "trigger_stamp_ns", "trigger_speed_m_s", "x_min_m", "x_max_m",
             "s_near_m", "s_far_m", "s_near_all_m", "s_far_all_m"]
     if len(gd) == 0:
         return {"plants": pd.DataFrame(columns=cols), "track_of_detection": pd.DataFrame(columns=["det_id", "track"])}
-    track = associate(gd, params["match_distance_m"])
-    trigger_line_px = cfg["schedule"]["trigger_line_frac"] * localize["camera"]["height_px"]
+    track = associate(gd, params.match_distance_m)
+    trigger_line_px = cfg.schedule.trigger_line_frac * localize["camera"]["height_px"]
     records = []
     for t, obs in gd.assign(track=track).groupby("track", sort=True):
-        if len(obs) < params["min_observations"]:
+        if len(obs) < params.min_observations:
             continue
         records.append(_plant_record(obs.sort_values("frame_index"), trigger_line_px))
     plants = pd.DataFrame(records)
@@ -108,7 +111,7 @@ def register(localize: dict, cfg) -> dict:
         plants = plants.sort_values(["first_frame", "s_near_m"]).reset_index(drop=True)
         plants.insert(0, "plant_key", np.arange(len(plants), dtype=np.int64))
         centre = (plants["x_min_m"] + plants["x_max_m"]) / 2
-        plants.insert(1, "nozzle", nozzle_for(centre.to_numpy(), cfg["rig"]["nozzle_x_m"]).astype(np.int64))
+        plants.insert(1, "nozzle", nozzle_for(centre.to_numpy(), cfg.rig.nozzle_x_m).astype(np.int64))
     else:
         plants = pd.DataFrame(columns=cols)
     return {"plants": plants[cols],

@@ -33,6 +33,7 @@ import numpy as np
 import pandas as pd
 
 from ..pipeline import stage
+from ..sections import Pipeline, Schedule
 from ..units import NS
 from .localize import distance_at, speed_at
 
@@ -40,7 +41,7 @@ from .localize import distance_at, speed_at
 MIN_TIMING_SPEED_M_S = 0.01
 
 
-def delay_action_times(plants: pd.DataFrame, odo: pd.DataFrame, p: dict,
+def delay_action_times(plants: pd.DataFrame, odo: pd.DataFrame, p: Schedule,
                        nozzle_height_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Open and close command times (ns) of Zhou's delay/action model (Eq 6-7, see module
     doc), and the speed (m/s) they rest on: the encoder speed at the decision frame."""
@@ -49,22 +50,22 @@ def delay_action_times(plants: pd.DataFrame, odo: pd.DataFrame, p: dict,
     s_boom = distance_at(odo, t_c)
     y_near = plants["s_near_m"].to_numpy() - s_boom
     y_far = plants["s_far_m"].to_numpy() - s_boom
-    flight = nozzle_height_m / p["droplet_speed_m_s"]
+    flight = nozzle_height_m / p.droplet_speed_m_s
     with np.errstate(divide="ignore", invalid="ignore"):   # v = 0 or NaN: skipped by the caller
-        t_open = t_c + ((y_near - p["margin_m"]) / v - p["valve_open_s"] - flight - p["command_latency_s"]) * NS
-        t_close = t_c + ((y_far + p["margin_m"]) / v - p["valve_close_s"] - flight - p["command_latency_s"]) * NS
-    t_open = np.maximum(t_open, t_c + p["processing_time_s"] * NS)
-    t_close = np.maximum(t_close, t_open + p["min_open_s"] * NS)
+        t_open = t_c + ((y_near - p.margin_m) / v - p.valve_open_s - flight - p.command_latency_s) * NS
+        t_close = t_c + ((y_far + p.margin_m) / v - p.valve_close_s - flight - p.command_latency_s) * NS
+    t_open = np.maximum(t_open, t_c + p.processing_time_s * NS)
+    t_close = np.maximum(t_close, t_open + p.min_open_s * NS)
     return t_open, t_close, v
 
 
 def distance_trigger_times(plants: pd.DataFrame, odo: pd.DataFrame,
-                           p: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                           p: Schedule) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Nasir Eq 6-7: open at the first encoder sample (after processing) with d <= L/2, open
     for L/v; also returns v (m/s), the encoder speed at the open command."""
     t_enc = odo["t_ns"].to_numpy(np.float64)
     s_enc = odo["s_m"].to_numpy()
-    t_ready = plants["trigger_stamp_ns"].to_numpy(np.float64) + p["processing_time_s"] * NS
+    t_ready = plants["trigger_stamp_ns"].to_numpy(np.float64) + p.processing_time_s * NS
     s_near = plants["s_near_m"].to_numpy()
     length = plants["s_far_m"].to_numpy() - s_near
     # first encoder sample with s >= s_near (s is non-decreasing up to noise: use the running max)
@@ -73,9 +74,9 @@ def distance_trigger_times(plants: pd.DataFrame, odo: pd.DataFrame,
     i_ready = np.searchsorted(t_enc, t_ready, side="left")
     i = np.minimum(np.maximum(i_dist, i_ready), len(t_enc) - 1)
     t_open = t_enc[i]
-    v = speed_at(odo, t_open, p["speed_window_s"])
+    v = speed_at(odo, t_open, p.speed_window_s)
     with np.errstate(divide="ignore", invalid="ignore"):   # v = 0 or NaN: skipped by the caller
-        t_close = t_open + np.maximum(length / v, p["min_open_s"]) * NS
+        t_close = t_open + np.maximum(length / v, p.min_open_s) * NS
     return t_open, t_close, v
 
 
@@ -108,21 +109,21 @@ def clip_to_span(t_open: np.ndarray, t_close: np.ndarray, span: dict, land_after
 
 
 @stage(version=2, sections=("rig", "schedule"))
-def schedule(register: dict, localize: dict, cfg) -> dict:
+def schedule(register: dict, localize: dict, cfg: Pipeline) -> dict:
     """Commands per plant (``commands``), the merged valve intervals (``intervals``) and the
     count of decisions skipped, dropped or clipped at the edges (``summary``)."""
     plants = register["plants"]
-    p = cfg["schedule"]
+    p = cfg.schedule
     odo = localize["odometry"]
     if len(plants) == 0:
         t_open = t_close = v = np.zeros(0)
-    elif p["model"] == "delay_action":
-        t_open, t_close, v = delay_action_times(plants, odo, p, cfg["rig"]["nozzle_height_m"])
+    elif p.model == "delay_action":
+        t_open, t_close, v = delay_action_times(plants, odo, p, cfg.rig.nozzle_height_m)
     else:
         t_open, t_close, v = distance_trigger_times(plants, odo, p)
-    t_ready = plants["trigger_stamp_ns"].to_numpy(np.float64) + p["processing_time_s"] * NS if len(plants) else t_open
+    t_ready = plants["trigger_stamp_ns"].to_numpy(np.float64) + p.processing_time_s * NS if len(plants) else t_open
     timed = np.isfinite(v) & (v >= MIN_TIMING_SPEED_M_S) & np.isfinite(t_open) & np.isfinite(t_close)
-    land_s = p["command_latency_s"] + p["valve_close_s"] + cfg["rig"]["nozzle_height_m"] / p["droplet_speed_m_s"]
+    land_s = p.command_latency_s + p.valve_close_s + cfg.rig.nozzle_height_m / p.droplet_speed_m_s
     t_open_c, t_close_c, in_span, clipped = clip_to_span(np.where(timed, t_open, 0.0), np.where(timed, t_close, 0.0),
                                                          localize["span"], land_s)
     keep = timed & in_span

@@ -1,0 +1,41 @@
+"""The metrics document (``metrics.json``): its schema id and the check against
+``schemas/metrics.schema.json`` that every write goes through (:func:`fieldeval.run.run_log`)
+and every report reads through."""
+
+from __future__ import annotations
+
+import functools
+import json
+from typing import Any
+
+import jsonschema
+
+from .errors import FieldevalError
+from .resources import schemas_dir
+
+METRICS_SCHEMA_ID = "fieldeval/metrics/1"
+
+
+@functools.cache
+def _validator() -> jsonschema.Draft202012Validator:
+    schema = json.loads((schemas_dir() / "metrics.schema.json").read_text(encoding="utf-8"))
+    return jsonschema.Draft202012Validator(schema)
+
+
+def _leaf(err: jsonschema.ValidationError) -> jsonschema.ValidationError:
+    while err.context:
+        err = jsonschema.exceptions.best_match(err.context)
+    return err
+
+
+def validate_metrics(obj: Any, source: str = "metrics.json") -> None:
+    """Raise FieldevalError for the first violation of the metrics schema (errors ordered by
+    JSON path, so the same document always names the same one): ``source: $.a.b: message``."""
+    errors = [_leaf(e) for e in _validator().iter_errors(obj)]
+    if not errors:
+        return
+    errors.sort(key=lambda e: (e.json_path, str(e.validator), e.message))
+    err = errors[0]
+    message = err.message if len(err.message) <= 200 else err.message[:197] + "..."
+    more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
+    raise FieldevalError(f"{source}: {err.json_path}: {message}{more}")
