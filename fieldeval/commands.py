@@ -90,7 +90,7 @@ def _f(x, digits: int = 1) -> str:
 
 
 def cmd_tables(args: argparse.Namespace) -> int:
-    from .report.papers import PAPERS, build_paper_tables
+    from .papers import PAPERS, build_paper_tables
 
     if args.logs and not args.paper:
         raise FieldevalError("--logs needs --paper (zhou2021 or nasir2023): the logs stand in for that paper's "

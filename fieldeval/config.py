@@ -5,10 +5,8 @@ Errors name the file, the key and its line, e.g.
 ``pipelines/x.toml:31: [schedule].margin_m: -1 is less than the minimum of 0``. Every
 number must be finite (TOML allows ``nan`` and ``inf``; a pipeline may not use them).
 
-Which file runs (:func:`resolve_pipeline_path`, :func:`shipped_pipeline`): a path given by
-the user must exist; a bare name given by the user that is no existing path, and a name in
-a log's metadata (always), are looked up under the shipped pipelines/ only, never in the
-current folder.
+Which file runs is decided by :func:`fieldeval.resources.resolve_pipeline_path` and
+:func:`fieldeval.resources.shipped_pipeline` (re-exported here).
 """
 
 from __future__ import annotations
@@ -18,15 +16,21 @@ import json
 import math
 import re
 import tomllib
+from collections.abc import Mapping
 from functools import lru_cache
 from pathlib import Path
-from collections.abc import Mapping
 from typing import Any
 
 import jsonschema
 
 from .errors import FieldevalError
-from .resources import models_dir, pipelines_dir, schemas_dir
+from .resources import (  # noqa: F401 - the two resolvers are re-exported
+    models_dir,
+    pipelines_dir,
+    resolve_pipeline_path,
+    schemas_dir,
+    shipped_pipeline,
+)
 from .sections import Pipeline, defaults
 
 #: Values used where a pipeline file is silent (the defaults of :mod:`fieldeval.sections`).
@@ -184,7 +188,7 @@ def _resolve_model(pipeline: Path, text: str, detect: dict) -> dict[str, str]:
     (``model_sha256``), so the detect stage's cache key changes whenever the model file
     does. A relative path is looked up next to the pipeline file, then under the shipped
     pipelines/ folder, then in models/."""
-    from .pipeline import file_sha256
+    from .io import file_sha256
 
     where = f"{pipeline}:{_line_of(text, ['detect', 'model']) or _line_of(text, ['detect'])}: [detect].model"
     name = detect.get("model")
@@ -231,52 +235,3 @@ def _timing_from_fit(pipeline: Path, text: str, section: str, fit_file: str) -> 
         raise FieldevalError(f"{where}: {fit_path} is not a `fieldeval valve fit --json` result "
                              f"({type(exc).__name__}: {exc})") from None
     return {"valve_open_s": timing["valve_open_s"], "valve_close_s": timing["valve_close_s"]}
-
-
-def _toml_name(name: str) -> str:
-    return name if name.endswith(".toml") else name + ".toml"
-
-
-def _has_separator(name: str) -> bool:
-    return "/" in name or "\\" in name
-
-
-def resolve_pipeline_path(name_or_path: str) -> Path:
-    """The pipeline file the user named (``--pipeline``), as an absolute path.
-
-    An existing file is used as given. Otherwise a bare name (no path separator:
-    ``zhou2021`` or ``zhou2021.toml``) is the shipped ``pipelines/`` file of that name. A
-    path that does not exist is a FieldevalError, never a fallback to a shipped file; it
-    suggests the shipped file of the same name where there is one.
-    """
-    given = Path(name_or_path)
-    if given.is_file():
-        return given.resolve()
-    if given.exists():
-        raise FieldevalError(f"pipeline {name_or_path!r}: {given} is not a regular file")
-    if name_or_path and not _has_separator(name_or_path) and name_or_path not in (".", ".."):
-        cand = pipelines_dir() / _toml_name(name_or_path)
-        if cand.is_file():
-            return cand.resolve()
-    known = ", ".join(sorted(p.name for p in pipelines_dir().glob("*.toml")))
-    hint = ""
-    if given.name and (pipelines_dir() / _toml_name(given.name)).is_file():
-        hint = f"; the shipped one of that name is pipelines/{_toml_name(given.name)}"
-    raise FieldevalError(f"pipeline file {name_or_path} does not exist{hint} (pipelines shipped with "
-                         f"fieldeval: {known})")
-
-
-def shipped_pipeline(name: str, where: str) -> Path:
-    """The shipped ``pipelines/`` file a log's metadata names (absolute path): a bare file
-    name only (docs/conventions.md), looked up nowhere else; ``where`` starts the error line."""
-    if (not name or _has_separator(name) or name in (".", "..") or Path(name).is_absolute()
-            or ".." in Path(name).parts):
-        raise FieldevalError(f"{where}: the log's metadata names pipeline {name!r}; a log may name only a "
-                             "file under pipelines/ by its bare name (e.g. zhou2021.toml); pass --pipeline FILE")
-    cand = pipelines_dir() / _toml_name(name)
-    if not cand.is_file():
-        known = ", ".join(sorted(p.name for p in pipelines_dir().glob("*.toml")))
-        raise FieldevalError(f"{where}: the log names pipeline {name!r}, which is not under pipelines/ "
-                             f"(shipped: {known}); pass --pipeline FILE")
-    return cand.resolve()
-

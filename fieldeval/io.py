@@ -9,6 +9,7 @@ program's files; a failed write removes its temporary file before the error prop
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -107,3 +108,16 @@ def parquet_bytes(df) -> bytes:
 def write_parquet(path: str | Path, df) -> Path:
     """A DataFrame as Parquet (zstd, no index), byte-identical for identical frames."""
     return atomic_write_bytes(path, parquet_bytes(df))
+
+
+def file_sha256(path: Path) -> str:
+    """sha256 of a file, or of a folder's files (relative names and contents, sorted)."""
+    h = hashlib.sha256()
+    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
+    for p in files:
+        if path.is_dir():
+            h.update(str(p.relative_to(path)).encode() + b"\0")
+        with open(p, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+    return h.hexdigest()

@@ -25,72 +25,17 @@ import shutil
 import socket
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import pandas as pd
 
-from .io import dumps_json, parquet_bytes, unique_name, write_new_file
+from .io import dumps_json, file_sha256, parquet_bytes, unique_name, write_new_file  # noqa: F401 - file_sha256 re-exported
 from .sections import Pipeline
-
-Outputs = dict[str, Any]  # table name -> DataFrame, or a JSON-able dict
-
-
-@dataclass(frozen=True)
-class Stage:
-    name: str
-    version: int
-    sections: tuple[str, ...]
-    func: Callable[..., Outputs]
-    inputs: tuple[str, ...]  # upstream stage names
-
-
-def stage(version: int, sections: tuple[str, ...] = ()):
-    """Declare a pipeline stage. ``sections`` = the pipeline sections its result depends on."""
-
-    def wrap(func: Callable[..., Outputs]) -> Stage:
-        names = tuple(p for p in inspect.signature(func).parameters if p not in ("log", "cfg"))
-        return Stage(func.__name__, version, tuple(sections), func, names)
-
-    return wrap
-
-
-def topological(stages: list[Stage]) -> list[Stage]:
-    """Order stages so that every stage comes after its inputs (stable for ties)."""
-    by_name = {s.name: s for s in stages}
-    done: list[Stage] = []
-    seen: set[str] = set()
-
-    def visit(s: Stage, trail: tuple[str, ...] = ()) -> None:
-        if s.name in seen:
-            return
-        if s.name in trail:
-            raise ValueError(f"stage cycle: {' -> '.join(trail + (s.name,))}")
-        for dep in s.inputs:
-            if dep not in by_name:
-                raise ValueError(f"stage {s.name} needs unknown input {dep!r}")
-            visit(by_name[dep], trail + (s.name,))
-        seen.add(s.name)
-        done.append(s)
-
-    for s in stages:
-        visit(s)
-    return done
-
-
-def file_sha256(path: Path) -> str:
-    """sha256 of a file, or of a folder's files (relative names and contents, sorted)."""
-    h = hashlib.sha256()
-    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
-    for p in files:
-        if path.is_dir():
-            h.update(str(p.relative_to(path)).encode() + b"\0")
-        with open(p, "rb") as f:
-            for block in iter(lambda: f.read(1 << 20), b""):
-                h.update(block)
-    return h.hexdigest()
+from .stages.graph import Outputs, Stage, stage, topological  # noqa: F401 - re-exported
 
 
 @lru_cache(maxsize=1)

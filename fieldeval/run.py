@@ -13,22 +13,23 @@ from __future__ import annotations
 import platform
 import sys
 import time
-from importlib import metadata as importlib_metadata
-from pathlib import Path
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from importlib import metadata as importlib_metadata
+from pathlib import Path
 from typing import Any
 
 import pandas as pd
 
 from . import __version__
-from .config import load_pipeline, resolve_pipeline_path, shipped_pipeline
+from .config import load_pipeline
 from .errors import FieldevalError
-from .io import to_jsonable, write_json, write_parquet
+from .io import file_sha256, to_jsonable, write_json, write_parquet
 from .logs.reader import open_log
 from .metrics import METRICS_SCHEMA_ID, validate_metrics
 from .outputs import output_cache_folder, replace_folder
-from .pipeline import file_sha256, run_stages
+from .pipeline import run_stages
+from .resources import resolve_pipeline_path, shipped_pipeline
 from .sections import Pipeline
 from .stages import STAGES
 
@@ -37,8 +38,8 @@ PACKAGES = ["numpy", "pandas", "pyarrow", "opencv-python-headless", "mcap", "mca
 
 def pipeline_for_log(log, explicit: str | None) -> Path:
     """The pipeline file (absolute path): ``explicit`` (``--pipeline``) by
-    :func:`~fieldeval.config.resolve_pipeline_path`, else the shipped ``pipelines/`` file
-    the log's ``fieldeval`` metadata names by bare name (:func:`~fieldeval.config.shipped_pipeline`;
+    :func:`~fieldeval.resources.resolve_pipeline_path`, else the shipped ``pipelines/`` file
+    the log's ``fieldeval`` metadata names by bare name (:func:`~fieldeval.resources.shipped_pipeline`;
     the current folder never shadows it)."""
     if explicit:
         return resolve_pipeline_path(explicit)

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from fieldeval.report.papers import PAPERS, build_paper_tables
+from fieldeval.papers import PAPERS, build_paper_tables
 
 REPORTS = Path(__file__).resolve().parent.parent / "reports"
 TEXT = {".md", ".tex", ".csv", ".json"}

@@ -43,7 +43,7 @@ def pipeline_topics(path: str | Path) -> dict[str, str]:
 def _roles_from_metadata(meta: Mapping[str, Mapping[str, str]], where: str) -> tuple[dict[str, str], str] | None:
     """Topics of the shipped pipeline the log's metadata names (by bare name only, as
     ``fieldeval run`` resolves it: the current folder never shadows it)."""
-    from ..config import shipped_pipeline
+    from ..resources import shipped_pipeline
 
     name = meta.get("fieldeval", {}).get("pipeline")
     if not name:

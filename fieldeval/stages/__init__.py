@@ -3,15 +3,15 @@
 ``STAGES`` is the default graph used by ``fieldeval run``.
 """
 
-from .read import read
-from .detect import detect
-from .localize import localize
-from .register import register
-from .schedule import schedule
 from .actuate import actuate
-from .footprint import footprint
 from .control import control
 from .deposition import deposition
+from .detect import detect
 from .evaluate import evaluate
+from .footprint import footprint
+from .localize import localize
+from .read import read
+from .register import register
+from .schedule import schedule
 
 STAGES = [read, detect, localize, register, schedule, actuate, footprint, control, deposition, evaluate]

@@ -19,9 +19,9 @@ import numpy as np
 import pandas as pd
 
 from ..hydraulics.replay import grid_points
-from ..pipeline import stage
 from ..sections import Actuate, Pipeline
 from ..units import NS
+from .graph import stage
 
 
 def valve_events(intervals: pd.DataFrame, p: Actuate) -> pd.DataFrame:

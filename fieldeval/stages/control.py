@@ -17,9 +17,9 @@ import numpy as np
 import pandas as pd
 
 from ..hydraulics import boom, replay
-from ..pipeline import stage
 from ..sections import Pipeline
 from ..units import NS
+from .graph import stage
 
 
 def intervals_to_states(intervals: pd.DataFrame, n_nozzles: int) -> pd.DataFrame:

@@ -11,8 +11,8 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from ..pipeline import stage
 from ..sections import Pipeline
+from .graph import stage
 
 
 def pair_bands_with_plants(bands: pd.DataFrame, plants: pd.DataFrame) -> pd.DataFrame:

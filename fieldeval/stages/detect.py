@@ -34,10 +34,15 @@ from ..detection.exg import (  # noqa: F401 - re-exported for callers of the for
 )
 from ..errors import FieldevalError
 from ..logs import images, roles, signals
-from ..logs.decode import decode_frame, frame_size, is_oversized, reduction_for_width
-from ..logs.decode import decode_reduction_for  # noqa: F401 - re-exported
-from ..pipeline import stage
+from ..logs.decode import (
+    decode_frame,
+    decode_reduction_for,  # noqa: F401 - re-exported
+    frame_size,
+    is_oversized,
+    reduction_for_width,
+)
 from ..sections import Detect, Pipeline
+from .graph import stage
 
 FRAME_STATUSES = ("ok", "undecodable", "oversized") + tuple(signals.REASONS[1:])   # + unusable stamps
 

@@ -13,11 +13,11 @@ import numpy as np
 import pandas as pd
 
 from ..evaluation import agreement, coverage, detection, deviation, stats
-from ..pipeline import stage
 from ..sections import Actuate, Pipeline
 from ..units import NS
 from .actuate import event_volume_l
 from .footprint import boom_track
+from .graph import stage
 
 
 def _unavailable(reason: str) -> dict:

@@ -12,9 +12,9 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from ..pipeline import stage
 from ..sections import Pipeline
 from ..units import NS
+from .graph import stage
 
 
 def bands(events: pd.DataFrame, pose_t_ns: np.ndarray, pose_y_m: np.ndarray, pose_z_m: np.ndarray,

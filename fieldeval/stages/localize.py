@@ -13,8 +13,8 @@ import pandas as pd
 
 from .. import geometry
 from ..errors import FieldevalError
-from ..pipeline import stage
 from ..sections import Pipeline
+from .graph import stage
 
 
 def odometry(wheels: pd.DataFrame, wheel_radius_m: float) -> pd.DataFrame:

@@ -6,8 +6,8 @@ import pandas as pd
 
 from ..logs import images, roles, signals
 from ..logs.ground_truth import read_gt_boxes, read_gt_plants, read_gt_stains
-from ..pipeline import stage
 from ..sections import Pipeline
+from .graph import stage
 
 
 def valve_intervals(valves: pd.DataFrame, n_nozzles: int, end_ns: int) -> pd.DataFrame:

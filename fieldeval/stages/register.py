@@ -16,8 +16,8 @@ from collections.abc import Sequence
 import numpy as np
 import pandas as pd
 
-from ..pipeline import stage
 from ..sections import Pipeline
+from .graph import stage
 
 
 def nozzle_for(x_m: np.ndarray, nozzle_x_m: Sequence[float]) -> np.ndarray:

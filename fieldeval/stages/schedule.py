@@ -32,9 +32,9 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from ..pipeline import stage
 from ..sections import Pipeline, Schedule
 from ..units import NS
+from .graph import stage
 from .localize import distance_at, speed_at
 
 #: Below this encoder speed (m/s) a delay (Zhou Eq 6) is no timing: the vehicle stands still.
