@@ -264,6 +264,7 @@ def run_stages(stages: list[Stage], *, log: Any, log_key: str, cfg: Pipeline, ca
         off = [sec for sec in s.sections if getattr(cfg.section(sec), "enabled", True) is False]
         loaded = cache.load(s.name, key)
         if loaded is not None:
+            s.check_outputs(loaded)
             outputs[s.name], cached[s.name] = loaded, True
         else:
             if progress and not off:
@@ -275,9 +276,10 @@ def run_stages(stages: list[Stage], *, log: Any, log_key: str, cfg: Pipeline, ca
             if "cfg" in params:
                 kwargs["cfg"] = cfg.only(s.sections)
             encoded = _encode(s.func(**kwargs))
-            cache.save(s.name, key, encoded)
             # later stages see exactly what a warm run loads, with or without a cache
             outputs[s.name], cached[s.name] = _decode(encoded), False
+            s.check_outputs(outputs[s.name])   # before it is stored: a broken contract is a bug
+            cache.save(s.name, key, encoded)
         seconds[s.name] = time.perf_counter() - t0
         if progress:
             progress(s.name, f"off ([{off[0]}].enabled = false)" if off else

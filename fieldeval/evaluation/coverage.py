@@ -1,4 +1,4 @@
-"""Which target plants a log can judge (DESIGN.md, "Trust at the edges").
+"""Which target plants a log can judge (docs/architecture.md, "Trust at the edges").
 
 A plant is evaluated only if, while the log ran, the boom passed it from ``margin`` before
 its near edge to ``margin`` beyond its far edge inside the span in which the boom pose is

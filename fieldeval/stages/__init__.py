@@ -1,4 +1,4 @@
-"""The replay stages, one module each, in data-flow order (docs/conventions.md, DESIGN.md).
+"""The replay stages, one module each, in data-flow order (docs/conventions.md, docs/architecture.md).
 
 ``STAGES`` is the default graph used by ``fieldeval run``.
 """

@@ -21,7 +21,7 @@ import pandas as pd
 from ..hydraulics.replay import grid_points
 from ..sections import Actuate, Pipeline
 from ..units import NS
-from .graph import stage
+from .graph import Output, Record, Table, stage
 
 
 def valve_events(intervals: pd.DataFrame, p: Actuate) -> pd.DataFrame:
@@ -85,7 +85,18 @@ def event_volume_l(events: pd.DataFrame, pressure: pd.DataFrame | None, p: Actua
     return out
 
 
-@stage(version=2, sections=("rig", "actuate"))
+#: What the stage returns (checked by the runner: fieldeval.stages.graph.Table).
+OUTPUTS: dict[str, Output] = {
+    "events": Table({"nozzle": "int64", "t_on_ns": "int64", "t_off_ns": "int64", "volume_l": "float64"}),
+    "flow": Table({"t_ns": "int64", "pressure_pa": "float64", "n_open": "int64", "target_lpm": "float64",
+                   "broadcast_lpm": "float64"}, optional=True),
+    "recorded_events": Table({"nozzle": "int64", "t_on_ns": "int64", "t_off_ns": "int64",
+                              "volume_l": "float64"}, optional=True),
+    "summary": Record(),
+}
+
+
+@stage(version=2, sections=("rig", "actuate"), outputs=OUTPUTS)
 def actuate(schedule: dict, read: dict, localize: dict, cfg: Pipeline) -> dict:
     """Valve events and volumes for the replay (``events``) and the recorded commands
     (``recorded_events``), both inside the pose span, the flow series of the replay over

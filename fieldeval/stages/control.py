@@ -19,7 +19,7 @@ import pandas as pd
 from ..hydraulics import boom, replay
 from ..sections import Pipeline
 from ..units import NS
-from .graph import stage
+from .graph import Output, Record, Table, stage
 
 
 def intervals_to_states(intervals: pd.DataFrame, n_nozzles: int) -> pd.DataFrame:
@@ -45,7 +45,15 @@ def boom_params(cfg: Pipeline) -> boom.BoomParams:
     return params
 
 
-@stage(version=1, sections=("pipeline", "rig", "actuate", "control"))
+#: What the stage returns (checked by the runner: fieldeval.stages.graph.Table).
+OUTPUTS: dict[str, Output] = {
+    "flow": Table({"t_ns": "int64", "pressure_pa": "float64", "target_lpm": "float64",
+                   "broadcast_lpm": "float64"}, optional=True),
+    "metrics": Record(),
+}
+
+
+@stage(version=1, sections=("pipeline", "rig", "actuate", "control"), outputs=OUTPUTS)
 def control(read: dict, schedule: dict, cfg: Pipeline) -> dict:
     """``metrics``: the control section of metrics.json with the replay's hydraulic volume;
     ``flow``: the targeted and broadcast flow through the hydraulics over time (Fig 16)."""

@@ -12,7 +12,7 @@ import numpy as np
 import pandas as pd
 
 from ..sections import Pipeline
-from .graph import stage
+from .graph import Output, Record, Table, stage
 
 
 def pair_bands_with_plants(bands: pd.DataFrame, plants: pd.DataFrame) -> pd.DataFrame:
@@ -26,7 +26,16 @@ def pair_bands_with_plants(bands: pd.DataFrame, plants: pd.DataFrame) -> pd.Data
     return bands.assign(plant_id=ids)
 
 
-@stage(version=1, sections=("pipeline", "rig", "deposition"))
+#: What the stage returns (checked by the runner: fieldeval.stages.graph.Table).
+OUTPUTS: dict[str, Output] = {
+    # per spray event; plant_id and cv may be missing (no plant under the band): dtypes not fixed
+    "per_event": Table(dict.fromkeys(["nozzle", "plant_id", "t_on_ns", "t_off_ns", "steps", "droplets",
+                                      "deposition_rate", "cv"], ""), optional=True),
+    "metrics": Record(),
+}
+
+
+@stage(version=1, sections=("pipeline", "rig", "deposition"), outputs=OUTPUTS)
 def deposition(footprint: dict, read: dict, localize: dict, cfg: Pipeline) -> dict:
     p = cfg.deposition
     if not p.enabled:

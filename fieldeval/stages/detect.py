@@ -42,7 +42,7 @@ from ..logs.decode import (
     reduction_for_width,
 )
 from ..sections import Detect, Pipeline
-from .graph import stage
+from .graph import Output, Table, stage
 
 FRAME_STATUSES = ("ok", "undecodable", "oversized") + tuple(signals.REASONS[1:])   # + unusable stamps
 
@@ -116,7 +116,17 @@ def _camera_info(read: dict | None) -> dict | None:
     return (read or {}).get("camera_info")
 
 
-@stage(version=3, sections=("topics", "rig", "localize", "detect"))
+#: What the stage returns (checked by the runner: fieldeval.stages.graph.Table).
+OUTPUTS: dict[str, Output] = {
+    "detections": Table({"frame_index": "int64", "stamp_ns": "int64", "x_min_px": "float64",
+                         "y_min_px": "float64", "x_max_px": "float64", "y_max_px": "float64",
+                         "score": "float64"}),
+    "frames": Table({"frame_index": "int64", "stamp_ns": "int64", "log_time_ns": "int64", "width_px": "int64",
+                     "height_px": "int64", "status": "str", "n_detections": "int64"}),
+}
+
+
+@stage(version=3, sections=("topics", "rig", "localize", "detect"), outputs=OUTPUTS)
 def detect(read, log, cfg: Pipeline) -> dict:
     """Detect plants in every frame. Outputs ``frames`` (one row per frame with its status:
     ``ok``, ``undecodable`` or ``oversized``, see :data:`FRAME_STATUSES`) and ``detections``

@@ -17,7 +17,7 @@ from ..sections import Actuate, Pipeline
 from ..units import NS
 from .actuate import event_volume_l
 from .footprint import boom_track
-from .graph import stage
+from .graph import Output, Record, Table, stage
 
 
 def _unavailable(reason: str) -> dict:
@@ -191,7 +191,18 @@ def data_quality(read: dict, detect: dict, localize: dict, register: dict, sched
     }
 
 
-@stage(version=2, sections=("pipeline", "rig", "schedule", "actuate", "evaluate"))
+#: What the stage returns (checked by the runner: fieldeval.stages.graph.Table).
+OUTPUTS: dict[str, Output] = {
+    "coverage": Table({"plant_id": "int64", "evaluated": "bool", "reason": "str"}, optional=True),
+    "plant_deviations": Table({"plant_id": "int64", "row": "int64", "sprayed": "bool", "n_bands": "int64",
+                               "y_start_m": "float64", "y_end_m": "float64", "d_l_mm": "float64",
+                               "d_u_mm": "float64", "full_coverage": "bool", "evaluated": "bool",
+                               "group": "int64", "n_plants_in_group": "int64"}, optional=True),
+    "metrics": Record(),
+}
+
+
+@stage(version=2, sections=("pipeline", "rig", "schedule", "actuate", "evaluate"), outputs=OUTPUTS)
 def evaluate(read: dict, detect: dict, localize: dict, register: dict, schedule: dict, actuate: dict,
              footprint: dict, control: dict, deposition: dict, cfg: Pipeline) -> dict:
     """``metrics`` (the deterministic part of metrics.json) and ``plant_deviations``."""

@@ -14,7 +14,7 @@ import pandas as pd
 
 from ..sections import Pipeline
 from ..units import NS
-from .graph import stage
+from .graph import Output, Record, Table, stage
 
 
 def bands(events: pd.DataFrame, pose_t_ns: np.ndarray, pose_y_m: np.ndarray, pose_z_m: np.ndarray,
@@ -42,7 +42,17 @@ def boom_track(read: dict, localize: dict, nozzle_height_m: float) -> tuple[str,
     return "encoders", odo["t_ns"].to_numpy(), odo["s_m"].to_numpy(float), np.full(len(odo), nozzle_height_m)
 
 
-@stage(version=1, sections=("rig", "actuate"))
+#: What the stage returns (checked by the runner: fieldeval.stages.graph.Table).
+OUTPUTS: dict[str, Output] = {
+    "bands": Table({"nozzle": "int64", "t_on_ns": "int64", "t_off_ns": "int64", "y_start_m": "float64",
+                    "y_end_m": "float64"}),
+    "recorded_bands": Table({"nozzle": "int64", "t_on_ns": "int64", "t_off_ns": "int64",
+                             "y_start_m": "float64", "y_end_m": "float64"}, optional=True),
+    "pose_source": Record(),
+}
+
+
+@stage(version=1, sections=("rig", "actuate"), outputs=OUTPUTS)
 def footprint(actuate: dict, read: dict, localize: dict, cfg: Pipeline) -> dict:
     """Bands of the replay (``bands``) and of the recorded commands (``recorded_bands``)."""
     rig = cfg.rig

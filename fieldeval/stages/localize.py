@@ -14,7 +14,7 @@ import pandas as pd
 from .. import geometry
 from ..errors import FieldevalError
 from ..sections import Pipeline
-from .graph import stage
+from .graph import Output, Record, Table, stage
 
 
 def odometry(wheels: pd.DataFrame, wheel_radius_m: float) -> pd.DataFrame:
@@ -124,7 +124,7 @@ def pose_span_ns(read: dict, odo: pd.DataFrame) -> dict[str, int]:
     """The span in which the boom pose is known: the encoder span, intersected with the
     ground-truth pose's span when the log has one (the footprint then uses that pose).
     Commands, bands and volumes outside it are clipped or excluded, never placed by
-    holding the last known pose (DESIGN.md, "Trust at the edges")."""
+    holding the last known pose (docs/architecture.md, "Trust at the edges")."""
     start, end = encoder_span_ns(odo)
     pose = read.get("gt_pose")
     if pose is not None and len(pose) >= 2:
@@ -132,7 +132,20 @@ def pose_span_ns(read: dict, odo: pd.DataFrame) -> dict[str, int]:
     return {"start_ns": start, "end_ns": end}
 
 
-@stage(version=2, sections=("rig", "localize", "detect", "schedule"))
+#: What the stage returns (checked by the runner: fieldeval.stages.graph.Table).
+OUTPUTS: dict[str, Output] = {
+    "ground_detections": Table({"det_id": "int64", "frame_index": "int64", "stamp_ns": "int64",
+                                "y_max_px": "float64", "truncated": "bool", "x_min_m": "float64",
+                                "x_max_m": "float64", "y_near_m": "float64", "y_far_m": "float64",
+                                "s_boom_m": "float64", "s_near_m": "float64", "s_far_m": "float64",
+                                "speed_m_s": "float64"}),
+    "odometry": Table({"t_ns": "int64", "s_m": "float64"}),
+    "span": Record(),
+    "camera": Record(),
+}
+
+
+@stage(version=2, sections=("rig", "localize", "detect", "schedule"), outputs=OUTPUTS)
 def localize(detect: dict, read: dict, cfg: Pipeline) -> dict:
     """Ground boxes of the detections in frames inside the encoder span (vehicle frame
     relative to the boom, and odometry frame ``s``), the odometry table ``s(t)``, the span

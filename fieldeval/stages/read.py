@@ -7,7 +7,7 @@ import pandas as pd
 from ..logs import images, roles, signals
 from ..logs.ground_truth import read_gt_boxes, read_gt_plants, read_gt_stains
 from ..sections import Pipeline
-from .graph import stage
+from .graph import Output, Record, Table, stage
 
 
 def valve_intervals(valves: pd.DataFrame, n_nozzles: int, end_ns: int) -> pd.DataFrame:
@@ -35,7 +35,31 @@ def valve_intervals(valves: pd.DataFrame, n_nozzles: int, end_ns: int) -> pd.Dat
     return pd.DataFrame(rows, columns=["nozzle", "t_open_ns", "t_close_ns"]).astype("int64")
 
 
-@stage(version=2, sections=("topics", "rig"))
+#: What the stage returns (checked by the runner: fieldeval.stages.graph.Table).
+OUTPUTS: dict[str, Output] = {
+    "gt_boxes": Table({"frame_stamp_ns": "int64", "plant_id": "int64", "x_min_px": "float64",
+                       "y_min_px": "float64", "x_max_px": "float64", "y_max_px": "float64",
+                       "truncated": "bool"}, optional=True),
+    "gt_plants": Table({"plant_id": "int64", "row": "int64", "x_min_m": "float64", "x_max_m": "float64",
+                        "y_min_m": "float64", "y_max_m": "float64"}, optional=True),
+    "gt_pose": Table({"t_ns": "int64", "x_m": "float64", "y_m": "float64", "z_m": "float64"}, optional=True),
+    "gt_stains": Table({"nozzle": "int64", "y_start_m": "float64", "y_end_m": "float64"}, optional=True),
+    "pressure": Table({"t_ns": "int64", "pressure_pa": "float64"}, optional=True),
+    "pump": Table({"t_ns": "int64", "pwm": "float64"}, optional=True),
+    "recorded_intervals": Table({"nozzle": "int64", "t_open_ns": "int64", "t_close_ns": "int64"}, optional=True),
+    "topic_stats": Table({"topic": "str", "msgtype": "str", "count": "int64", "first_ns": "Int64",
+                          "last_ns": "Int64", "rate_hz": "float64", "gaps": "int64",
+                          "longest_gap_s": "float64"}),
+    "valves": Table({"t_ns": "int64", "log_time_ns": "int64"}, optional=True, prefix="open_", prefix_dtype="bool"),
+    "wheels": Table({"t_ns": "int64", "left_rad": "float64", "right_rad": "float64"}),
+    "roles_found": Record(),
+    "signal_checks": Record(),
+    "damage": Record(),
+    "camera_info": Record(optional=True),
+}
+
+
+@stage(version=2, sections=("topics", "rig"), outputs=OUTPUTS)
 def read(log, cfg: Pipeline) -> dict:
     """Read wheels, pressure, pump, recorded valve commands, camera info and ground truth.
 

@@ -17,7 +17,7 @@ import numpy as np
 import pandas as pd
 
 from ..sections import Pipeline
-from .graph import stage
+from .graph import Output, Table, stage
 
 
 def nozzle_for(x_m: np.ndarray, nozzle_x_m: Sequence[float]) -> np.ndarray:
@@ -88,7 +88,18 @@ def _plant_record(obs: pd.DataFrame, trigger_line_px: float) -> dict:
     }
 
 
-@stage(version=2, sections=("rig", "register", "schedule"))
+#: What the stage returns (checked by the runner: fieldeval.stages.graph.Table).
+OUTPUTS: dict[str, Output] = {
+    "plants": Table({"plant_key": "int64", "nozzle": "int64", "n_observations": "int64",
+                     "n_untruncated": "int64", "first_frame": "int64", "last_frame": "int64",
+                     "trigger_frame": "int64", "trigger_stamp_ns": "int64", "trigger_speed_m_s": "float64",
+                     "x_min_m": "float64", "x_max_m": "float64", "s_near_m": "float64", "s_far_m": "float64",
+                     "s_near_all_m": "float64", "s_far_all_m": "float64"}),
+    "track_of_detection": Table({"det_id": "int64", "track": "int64"}),
+}
+
+
+@stage(version=2, sections=("rig", "register", "schedule"), outputs=OUTPUTS)
 def register(localize: dict, cfg: Pipeline) -> dict:
     """Registered plants: ``plant_key`` (0..n-1 in order of first sight), extents in the
     odometry frame, nozzle, and the trigger observation."""
@@ -102,7 +113,7 @@ def register(localize: dict, cfg: Pipeline) -> dict:
     track = associate(gd, params.match_distance_m)
     trigger_line_px = cfg.schedule.trigger_line_frac * localize["camera"]["height_px"]
     records = []
-    for t, obs in gd.assign(track=track).groupby("track", sort=True):
+    for _, obs in gd.assign(track=track).groupby("track", sort=True):
         if len(obs) < params.min_observations:
             continue
         records.append(_plant_record(obs.sort_values("frame_index"), trigger_line_px))

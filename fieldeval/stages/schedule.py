@@ -19,7 +19,7 @@ at t reaches the ground as spray at t + t_e + Y1 + h/v_d):
 
 Overlapping commands on one nozzle are merged into one open interval.
 
-Edges of the log (DESIGN.md, "Trust at the edges"): a decision whose speed is unknown (NaN
+Edges of the log (docs/architecture.md, "Trust at the edges"): a decision whose speed is unknown (NaN
 from :func:`~fieldeval.stages.localize.speed_at`) or below ``MIN_TIMING_SPEED_M_S`` cannot be
 timed and is skipped, counted in ``summary``, never scheduled at a floor speed. Commands are
 kept inside the span in which the boom pose is known: one that would open only after the
@@ -34,7 +34,7 @@ import pandas as pd
 
 from ..sections import Pipeline, Schedule
 from ..units import NS
-from .graph import stage
+from .graph import Output, Record, Table, stage
 from .localize import distance_at, speed_at
 
 #: Below this encoder speed (m/s) a delay (Zhou Eq 6) is no timing: the vehicle stands still.
@@ -108,7 +108,16 @@ def clip_to_span(t_open: np.ndarray, t_close: np.ndarray, span: dict, land_after
     return np.maximum(t_open, span["start_ns"]), np.minimum(t_close, last_close), keep, clipped
 
 
-@stage(version=2, sections=("rig", "schedule"))
+#: What the stage returns (checked by the runner: fieldeval.stages.graph.Table).
+OUTPUTS: dict[str, Output] = {
+    "commands": Table({"plant_key": "int64", "nozzle": "int64", "t_open_ns": "int64", "t_close_ns": "int64",
+                       "late": "bool", "clipped_to_span": "bool"}),
+    "intervals": Table({"nozzle": "int64", "t_open_ns": "int64", "t_close_ns": "int64", "n_plants": "int64"}),
+    "summary": Record(),
+}
+
+
+@stage(version=2, sections=("rig", "schedule"), outputs=OUTPUTS)
 def schedule(register: dict, localize: dict, cfg: Pipeline) -> dict:
     """Commands per plant (``commands``), the merged valve intervals (``intervals``) and the
     count of decisions skipped, dropped or clipped at the edges (``summary``)."""
