@@ -19,14 +19,19 @@ def _progress(log_name: str):
 def cmd_run(args: argparse.Namespace) -> int:
     from .executors import output_dirs, run_logs
     from .run import RunFailure, run_log
+    from .runs.registry import record_runs
 
     logs = [Path(p) for p in args.logs]
     _check_pipeline_arg(args.pipeline)
     outs = output_dirs(logs, Path(args.out))
-    if len(logs) == 1:  # one log: errors propagate as one line, per-stage progress
+    registry = Path(args.registry) if args.registry else Path(args.out) / "runs.duckdb"
+    if len(logs) == 1 and not args.scheduler:  # one log: errors propagate as one line, per-stage progress
         run = run_log(logs[0], outs[0], pipeline=args.pipeline, cache_dir=args.cache,
-                      progress=None if args.quiet else _progress(logs[0].name), salvage=args.salvage)
+                      progress=None if args.quiet else _progress(logs[0].name), salvage=args.salvage,
+                      keep=[registry, registry.with_name(registry.name + ".wal")])
         print(f"fieldeval run: {logs[0]} -> {outs[0]}/metrics.json, {run.pipeline_line()}", file=sys.stderr)
+        (run_id,) = record_runs([run], registry)
+        print(f"fieldeval run: registry {registry} (run {run_id})", file=sys.stderr)
         print(summary_line(logs[0].name, run.metrics))
         if args.rerun:
             from .report.rerun_export import export_rerun
@@ -45,7 +50,9 @@ def cmd_run(args: argparse.Namespace) -> int:
             print(f"  -> {res.out_dir}/metrics.json, {res.pipeline_line()}", file=sys.stderr)
 
     results = run_logs(logs, Path(args.out), pipeline=args.pipeline, cache_dir=args.cache, jobs=args.jobs,
-                       on_done=done, salvage=args.salvage)
+                       on_done=done, salvage=args.salvage, scheduler=args.scheduler)
+    recorded = record_runs(results, registry)
+    print(f"fieldeval run: registry {registry} ({len(recorded)} runs recorded)", file=sys.stderr)
     failed = sum(isinstance(r, RunFailure) for r in results)
     if failed:
         print(f"fieldeval run: {failed} of {len(logs)} logs failed", file=sys.stderr)
@@ -122,6 +129,12 @@ def add_subcommands(sub) -> None:
     p.add_argument("--cache", help="stage cache folder (default: OUT/.fieldeval-cache)")
     p.add_argument("-j", "--jobs", type=int, default=1,
                    help="replay several logs in parallel: one Dask worker process per job (default: %(default)s)")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="run the logs on this running dask.distributed scheduler (tcp://host:port), one task "
+                        "per log; its workers must see the same paths (docs/cluster.md)")
+    p.add_argument("--registry", metavar="FILE",
+                   help="record each run in this run registry, a DuckDB file (default: OUT/runs.duckdb; "
+                        "`fieldeval runs list`, docs/compare.md)")
     p.add_argument("--rerun", metavar="FILE.rrd",
                    help="also write a Rerun recording of the replay (one log only; open with `rerun FILE.rrd`)")
     p.add_argument("--salvage", action="store_true",

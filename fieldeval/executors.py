@@ -1,18 +1,37 @@
-"""Executors: replay several logs in this process or as one Dask task per log.
+"""Executors: replay logs (or sweep points) in this process, as one Dask task each on a
+local cluster (``jobs > 1``), or on an existing dask.distributed cluster (``scheduler``).
 
 Results come back as :class:`~fieldeval.run.RunOutcome` or :class:`~fieldeval.run.RunFailure`
-in input order and are identical for any executor; one log's failure never stops the others.
+in input order and are identical for any executor; one task's failure never stops the
+others. On an existing cluster every worker must see the log files, the output folders and
+the cache folder under the same paths, and run the same fieldeval (docs/cluster.md).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from .errors import FieldevalError, one_line_warnings
 from .run import RunFailure, RunOutcome, run_log
 
 Result = RunOutcome | RunFailure
+#: how long to try reaching a ``scheduler`` address
+CONNECT_TIMEOUT = "10s"
+
+
+@dataclass(frozen=True)
+class Task:
+    """One replay: a log into an output folder, with optional pipeline overrides."""
+
+    log: str
+    out: str
+    pipeline: str | None = None
+    cache_dir: str | None = None
+    salvage: bool = False
+    overrides: Mapping[str, Any] = field(default_factory=dict)
 
 
 def output_dirs(logs: list[Path], out_dir: Path) -> list[Path]:
@@ -23,43 +42,126 @@ def output_dirs(logs: list[Path], out_dir: Path) -> list[Path]:
     return [out_dir] if len(logs) == 1 else [out_dir / s for s in stems]
 
 
-def run_one(log: str, out: str, pipeline: str | None, cache_dir: str | None, salvage: bool = False) -> Result:
+def run_one(log: str, out: str, pipeline: str | None, cache_dir: str | None, salvage: bool = False,
+            overrides: Mapping[str, Any] | None = None) -> Result:
     """One log, never raising: its outcome, or a :class:`RunFailure` with one line (a Dask
     task; its warnings print as one line in the worker too)."""
     try:
         with one_line_warnings():
-            return run_log(log, out, pipeline=pipeline, cache_dir=cache_dir, salvage=salvage)
+            return run_log(log, out, pipeline=pipeline, cache_dir=cache_dir, salvage=salvage,
+                           overrides=dict(overrides) if overrides else None)
     except FieldevalError as exc:
         return RunFailure(Path(log), Path(out), str(exc))
     except Exception as exc:  # a bug, not bad input: still one line per log, the others go on
         return RunFailure(Path(log), Path(out), f"internal error ({type(exc).__name__}: {exc}); please report it")
 
 
-def run_logs(logs: list[str | Path], out_dir: str | Path, *, pipeline: str | None = None,
-             cache_dir: str | Path | None = None, jobs: int = 1,
-             on_done: Callable[[Path, Result], None] | None = None, salvage: bool = False) -> list[Result]:
-    """Replay several logs, in this process (``jobs=1``) or as one Dask task per log on a
-    local cluster of ``jobs`` worker processes. ``on_done(log, result)`` is called as each
-    log finishes."""
-    logs = [Path(p) for p in logs]
-    outs = output_dirs(logs, Path(out_dir))
-    args = [(str(lg), str(o), pipeline, str(cache_dir) if cache_dir else None, salvage) for lg, o in zip(logs, outs)]
-    results: list[Result | None] = [None] * len(logs)
-    if jobs <= 1 or len(logs) == 1:
-        for i, a in enumerate(args):
-            results[i] = run_one(*a)
-            if on_done:
-                on_done(logs[i], results[i])
-        return results  # type: ignore[return-value]
-    from dask.distributed import Client, LocalCluster, as_completed
+def _run_task(task: Task) -> Result:
+    return run_one(task.log, task.out, task.pipeline, task.cache_dir, task.salvage, task.overrides)
 
+
+def run_tasks(tasks: Sequence[Task], *, jobs: int = 1, scheduler: str | None = None,
+              on_done: Callable[[int, Result], None] | None = None) -> list[Result]:
+    """Run ``tasks``: in this process (``jobs <= 1`` and no scheduler, or a single task
+    without one), on a local cluster of ``jobs`` worker processes, or one Dask task each on
+    the cluster at ``scheduler`` (``tcp://host:port``). ``on_done(index, result)`` is called
+    as each finishes; results come back in task order."""
+    if scheduler is None and (jobs <= 1 or len(tasks) <= 1):
+        results = []
+        for i, task in enumerate(tasks):
+            results.append(_run_task(task))
+            if on_done:
+                on_done(i, results[-1])
+        return results
+    from dask.distributed import Client, LocalCluster
+
+    if scheduler is not None:
+        tasks = [_absolute(t) for t in tasks]  # workers need not share this process's folder
+        _check_reachable(scheduler)
+        try:
+            client = Client(scheduler, timeout=CONNECT_TIMEOUT)
+        except Exception as exc:  # a refused or timed-out connection, or something else answering there
+            raise FieldevalError(f"--scheduler {scheduler}: no Dask scheduler answered there "
+                                 f"({type(exc).__name__}: {' '.join(str(exc).split())[:200]})") from None
+        with client:
+            return _submit(client, tasks, on_done)
     with LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
             Client(cluster) as client:
-        futures = [client.submit(run_one, *a, key=f"fieldeval-run-{i}-{a[0]}", pure=False) for i, a in enumerate(args)]
-        index = {f.key: i for i, f in enumerate(futures)}
-        for fut, res in as_completed(futures, with_results=True):
-            i = index[fut.key]
-            results[i] = res
-            if on_done:
-                on_done(logs[i], res)
+        return _submit(client, tasks, on_done)
+
+
+def _check_reachable(address: str) -> None:
+    """One FieldevalError line unless ``address`` is a Dask address whose host:port accepts
+    a TCP connection (checked before a Client exists, which would linger on failure)."""
+    import socket
+
+    from dask.utils import parse_timedelta
+    from distributed.comm import get_address_host_port
+
+    try:
+        host, port = get_address_host_port(address)
+    except ValueError as exc:
+        raise FieldevalError(f"--scheduler {address}: not a Dask scheduler address ({exc}); expected "
+                             "tcp://HOST:PORT, e.g. tcp://10.0.0.5:8786") from None
+    try:
+        socket.create_connection((host, port), timeout=parse_timedelta(CONNECT_TIMEOUT)).close()
+    except OSError as exc:
+        raise FieldevalError(f"--scheduler {address}: cannot connect to a Dask scheduler there "
+                             f"({exc.strerror or exc})") from None
+
+
+def _size(path: str) -> int:
+    """Bytes of a log file or bag folder (0 when it cannot be read: that task fails by itself)."""
+    p = Path(path)
+    try:
+        return p.stat().st_size if p.is_file() else sum(f.stat().st_size for f in p.rglob("*") if f.is_file())
+    except OSError:
+        return 0
+
+
+def _absolute(t: Task) -> Task:
+    from dataclasses import replace
+    from os.path import abspath
+
+    pipeline = abspath(t.pipeline) if t.pipeline and Path(t.pipeline).exists() else t.pipeline
+    return replace(t, log=abspath(t.log), out=abspath(t.out), pipeline=pipeline,
+                   cache_dir=abspath(t.cache_dir) if t.cache_dir else None)
+
+
+def _submit(client, tasks: Sequence[Task], on_done: Callable[[int, Result], None] | None) -> list[Result]:
+    """One Dask task per task (never merged: ``pure=False``; larger logs get a higher
+    priority), gathered as they finish; a task whose worker died is that task's
+    :class:`RunFailure`."""
+    from dask.distributed import as_completed
+
+    sizes = [_size(t.log) for t in tasks]  # the largest logs first: fewer idle workers at the end
+    futures = [client.submit(_run_task, t, key=f"fieldeval-run-{i}-{t.out}", pure=False, priority=sizes[i])
+               for i, t in enumerate(tasks)]
+    index = {f.key: i for i, f in enumerate(futures)}
+    results: list[Result | None] = [None] * len(tasks)
+    for fut in as_completed(futures):
+        i = index[fut.key]
+        try:
+            res = fut.result()
+        except Exception as exc:  # the worker was lost, or the task could not be unpickled there
+            res = RunFailure(Path(tasks[i].log), Path(tasks[i].out),
+                             f"Dask task failed on the cluster ({type(exc).__name__}: {exc})")
+        results[i] = res
+        if on_done:
+            on_done(i, res)
     return results  # type: ignore[return-value]
+
+
+def run_logs(logs: list[str | Path], out_dir: str | Path, *, pipeline: str | None = None,
+             cache_dir: str | Path | None = None, jobs: int = 1,
+             on_done: Callable[[Path, Result], None] | None = None, salvage: bool = False,
+             scheduler: str | None = None) -> list[Result]:
+    """Replay several logs, in this process (``jobs=1``), as one Dask task per log on a
+    local cluster of ``jobs`` worker processes, or on the existing cluster at ``scheduler``.
+    ``on_done(log, result)`` is called as each log finishes."""
+    logs = [Path(p) for p in logs]
+    outs = output_dirs(logs, Path(out_dir))
+    tasks = [Task(str(lg), str(o), pipeline, str(cache_dir) if cache_dir else None, salvage)
+             for lg, o in zip(logs, outs)]
+    done = (lambda i, res: on_done(logs[i], res)) if on_done else None
+    return run_tasks(tasks, jobs=jobs, scheduler=scheduler, on_done=done)

@@ -13,7 +13,7 @@ from __future__ import annotations
 import platform
 import sys
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import metadata as importlib_metadata
 from pathlib import Path
@@ -96,11 +96,13 @@ class RunFailure:
 
 def run_log(log_path: str | Path, out_dir: str | Path, *, pipeline: str | None = None,
             cache_dir: str | Path | None = None, progress: Callable[[str, str], None] | None = None,
-            salvage: bool = False, overrides: Mapping[str, Any] | None = None) -> RunOutcome:
+            salvage: bool = False, overrides: Mapping[str, Any] | None = None,
+            keep: Sequence[Path] = ()) -> RunOutcome:
     """Replay and evaluate one log. A damaged log stops with one FieldevalError line before
     any stage runs (cached or not) unless ``salvage``: then only what survives is evaluated
     (``log.damage_report()``). ``overrides`` set pipeline keys (``{"schedule.margin_m": 0.02}``)
-    over the file's; they are recorded in metrics.json and manifest.json."""
+    over the file's; they are recorded in metrics.json and manifest.json. ``keep``: files or
+    folders inside ``out_dir`` that the new results must not replace (a run registry there)."""
     log_path = Path(log_path)
     out_dir = Path(out_dir)
     cache = output_cache_folder(out_dir, cache_dir)  # OUT checked first: one line, before the replay
@@ -144,7 +146,7 @@ def run_log(log_path: str | Path, out_dir: str | Path, *, pipeline: str | None =
     tables = {f"{stage_name}.{name}": value for stage_name, outputs in result.outputs.items()
               for name, value in outputs.items() if isinstance(value, pd.DataFrame)}
     # staged next to OUT, then swapped in whole (fieldeval/outputs.py); the cache moves along
-    with replace_folder(out_dir, keep=[cache]) as staged:
+    with replace_folder(out_dir, keep=[cache, *keep]) as staged:
         for name, table in tables.items():
             write_parquet(staged / "tables" / f"{name}.parquet", table)
         write_json(staged / "manifest.json", manifest)

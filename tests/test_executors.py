@@ -1,27 +1,43 @@
-"""Several logs: the Dask executor gives exactly what the in-process one gives."""
+"""Several logs: the local Dask executor gives exactly what the in-process one gives."""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
 
-from fieldeval.run import run_logs
+from fieldeval.executors import Task, output_dirs, run_logs, run_tasks
+from fieldeval.run import RunFailure, RunOutcome
 
 SAMPLES = Path(__file__).resolve().parent.parent / "sample_logs"
 
 
-def test_dask_equals_in_process_and_isolates_failures(tmp_path):
-    logs = [SAMPLES / "zhou2021_E2.mcap", tmp_path / "missing.mcap", SAMPLES / "zhou2021_E3.mcap"]
+def _metrics_text(res: RunOutcome) -> str:
+    m = dict(res.metrics)
+    m.pop("performance")
+    return json.dumps(m, sort_keys=True)
+
+
+def test_dask_equals_in_process_and_isolates_failures(tmp_path, tmp_path_factory):
+    logs = [SAMPLES / "zhou2021_E2.mcap", tmp_path / "missing.mcap", SAMPLES / "zhou2021_E1.mcap"]
     seen = []
-    serial = run_logs(logs, tmp_path / "serial")
+    cache = tmp_path_factory.getbasetemp() / "shared-stage-cache"  # warm when other test files ran first
+    serial = run_logs(logs, tmp_path / "serial", cache_dir=cache)
     parallel = run_logs(logs, tmp_path / "dask", jobs=2, on_done=lambda log, res: seen.append(log.name))
     assert sorted(seen) == sorted(p.name for p in logs)
-    assert "missing.mcap" in serial[1]["error"] and "missing.mcap" in parallel[1]["error"]
+    assert isinstance(serial[1], RunFailure) and isinstance(parallel[1], RunFailure)
+    assert "missing.mcap" in serial[1].error and serial[1].error == parallel[1].error
     for s, p in zip(serial, parallel):
-        if "metrics" in s:
-            a, b = dict(s["metrics"]), dict(p["metrics"])
-            a.pop("performance"), b.pop("performance")
-            assert json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
-    for name in ("zhou2021_E2", "zhou2021_E3"):
+        if isinstance(s, RunOutcome):
+            assert not any(p.metrics["performance"]["stages_from_cache"].values())  # computed on the workers
+            assert _metrics_text(s) == _metrics_text(p)
+    for name in ("zhou2021_E2", "zhou2021_E1"):
         for f in sorted((tmp_path / "serial" / name / "tables").glob("*.parquet")):
             assert f.read_bytes() == (tmp_path / "dask" / name / "tables" / f.name).read_bytes(), f.name
+
+
+def test_run_tasks_keeps_task_order(tmp_path):
+    missing = [Task(str(tmp_path / f"m{i}.mcap"), str(tmp_path / f"o{i}")) for i in range(3)]
+    order = []
+    results = run_tasks(missing, on_done=lambda i, r: order.append(i))
+    assert order == [0, 1, 2] and [r.log_path.name for r in results] == ["m0.mcap", "m1.mcap", "m2.mcap"]
+    assert output_dirs([Path("a/x.mcap")], tmp_path) == [tmp_path]

@@ -1,0 +1,13 @@
+"""Many runs: a registry of runs (DuckDB), comparisons and gates between two runs, what-if
+sweeps over pipeline keys, and reports over a user's own runs.
+
+- :mod:`fieldeval.runs.registry`: ``record_run``, ``record_runs``, the ``runs`` table.
+- :mod:`fieldeval.runs.compare`: ``fieldeval compare RUN_A RUN_B --fail-if EXPR`` (docs/compare.md).
+- :mod:`fieldeval.runs.sweep`: ``fieldeval sweep LOG --set SECTION.KEY=V1,V2 --out DIR``.
+- :mod:`fieldeval.runs.report`: ``fieldeval report RUN... --out DIR [--group-by LABEL]``.
+- :mod:`fieldeval.runs.cli`: the sub-commands ``runs``, ``compare``, ``sweep``, ``report``.
+"""
+
+from .registry import record_run, record_runs
+
+__all__ = ["record_run", "record_runs"]
