@@ -128,7 +128,7 @@ def add_subcommands(sub) -> None:
     p.add_argument("--out", default="out", help="output folder (default: %(default)s)")
     p.add_argument("--cache", help="stage cache folder (default: OUT/.fieldeval-cache)")
     p.add_argument("-j", "--jobs", type=int, default=1,
-                   help="replay several logs in parallel: one Dask worker process per job (default: %(default)s)")
+                   help="replay several logs in parallel in this many worker processes (default: %(default)s)")
     p.add_argument("--scheduler", metavar="ADDRESS",
                    help="run the logs on this running dask.distributed scheduler (tcp://host:port), one task "
                         "per log; its workers must see the same paths (docs/cluster.md)")

@@ -1,5 +1,6 @@
-"""Executors: replay logs (or sweep points) in this process, as one Dask task each on a
-local cluster (``jobs > 1``), or on an existing dask.distributed cluster (``scheduler``).
+"""Executors: replay logs (or sweep points) in this process, in ``jobs`` local worker
+processes (``jobs > 1``), or as one Dask task each on an existing dask.distributed cluster
+(``scheduler``).
 
 Results come back as :class:`~fieldeval.run.RunOutcome` or :class:`~fieldeval.run.RunFailure`
 in input order and are identical for any executor; one task's failure never stops the
@@ -63,7 +64,7 @@ def _run_task(task: Task) -> Result:
 def run_tasks(tasks: Sequence[Task], *, jobs: int = 1, scheduler: str | None = None,
               on_done: Callable[[int, Result], None] | None = None) -> list[Result]:
     """Run ``tasks``: in this process (``jobs <= 1`` and no scheduler, or a single task
-    without one), on a local cluster of ``jobs`` worker processes, or one Dask task each on
+    without one), in ``jobs`` local worker processes, or one Dask task each on
     the cluster at ``scheduler`` (``tcp://host:port``). ``on_done(index, result)`` is called
     as each finishes; results come back in task order."""
     if scheduler is None and (jobs <= 1 or len(tasks) <= 1):
@@ -73,9 +74,9 @@ def run_tasks(tasks: Sequence[Task], *, jobs: int = 1, scheduler: str | None = N
             if on_done:
                 on_done(i, results[-1])
         return results
-    from dask.distributed import Client, LocalCluster
-
     if scheduler is not None:
+        from dask.distributed import Client
+
         tasks = [_absolute(t) for t in tasks]  # workers need not share this process's folder
         _check_reachable(scheduler)
         try:
@@ -85,9 +86,37 @@ def run_tasks(tasks: Sequence[Task], *, jobs: int = 1, scheduler: str | None = N
                                  f"({type(exc).__name__}: {' '.join(str(exc).split())[:200]})") from None
         with client:
             return _submit(client, tasks, on_done)
-    with LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
-            Client(cluster) as client:
-        return _submit(client, tasks, on_done)
+    return _run_local(tasks, jobs, on_done)
+
+
+def _run_local(tasks: Sequence[Task], jobs: int, on_done: Callable[[int, Result], None] | None) -> list[Result]:
+    """``jobs`` worker processes on this machine (``-j``): a process pool whose workers are
+    forked from a server that has imported fieldeval once (no cluster to start, so two logs
+    with ``-j 2`` cost about one log more than one). Largest logs first; a worker that dies
+    fails the tasks it held, each as its own :class:`RunFailure`."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    if "forkserver" in multiprocessing.get_all_start_methods():
+        ctx = multiprocessing.get_context("forkserver")
+        ctx.set_forkserver_preload(["fieldeval.run"])
+    else:
+        ctx = multiprocessing.get_context("spawn")
+    order = sorted(range(len(tasks)), key=lambda i: -_size(tasks[i].log))
+    results: list[Result | None] = [None] * len(tasks)
+    with ProcessPoolExecutor(max_workers=min(jobs, len(tasks)), mp_context=ctx) as pool:
+        futures = {pool.submit(_run_task, tasks[i]): i for i in order}
+        for fut in as_completed(futures):
+            i = futures[fut]
+            try:
+                res = fut.result()
+            except Exception as exc:  # the worker process died (killed, out of memory)
+                res = RunFailure(Path(tasks[i].log), Path(tasks[i].out),
+                                 f"worker process failed ({type(exc).__name__}: {exc})")
+            results[i] = res
+            if on_done:
+                on_done(i, res)
+    return results  # type: ignore[return-value]
 
 
 def _check_reachable(address: str) -> None:
@@ -156,8 +185,8 @@ def run_logs(logs: list[str | Path], out_dir: str | Path, *, pipeline: str | Non
              cache_dir: str | Path | None = None, jobs: int = 1,
              on_done: Callable[[Path, Result], None] | None = None, salvage: bool = False,
              scheduler: str | None = None) -> list[Result]:
-    """Replay several logs, in this process (``jobs=1``), as one Dask task per log on a
-    local cluster of ``jobs`` worker processes, or on the existing cluster at ``scheduler``.
+    """Replay several logs, in this process (``jobs=1``), one task per log in a
+    pool of ``jobs`` local worker processes, or on the existing cluster at ``scheduler``.
     ``on_done(log, result)`` is called as each log finishes."""
     logs = [Path(p) for p in logs]
     outs = output_dirs(logs, Path(out_dir))
