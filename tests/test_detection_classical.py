@@ -7,11 +7,17 @@ import cv2
 import numpy as np
 import pytest
 
-from fieldeval.detection.classical import (DEFAULTS, exg_improved_detector, ground_metres_per_px,
-                                          ground_scaled_detector, merge_within_gap, params_from)
+from fieldeval.detection.classical import (
+    DEFAULTS,
+    exg_improved_detector,
+    ground_metres_per_px,
+    ground_scaled_detector,
+    merge_within_gap,
+    params_from,
+)
+from fieldeval.detection.exg import exg_otsu_detector, flat_ground
 from fieldeval.errors import FieldevalError
 from fieldeval.evaluation.detection import box_iou
-from fieldeval.detection.exg import exg_otsu_detector, flat_ground
 from fieldeval.sections import Detect
 from fieldeval.stages.detect import make_detector
 
@@ -23,7 +29,7 @@ def field_image(seed: int = 0, border_plant: bool = False):
     img = np.empty((480, 640, 3), np.uint8)
     img[:] = (70, 100, 140)
     img = cv2.add(img, rng.integers(0, 20, img.shape, dtype=np.uint8))
-    for k in range(40):
+    for _ in range(40):
         x, y = int(rng.integers(0, 640)), int(rng.integers(0, 480))
         a = rng.uniform(0, np.pi)
         length = rng.uniform(30, 80)

@@ -10,8 +10,7 @@ import numpy as np
 import pytest
 
 from fieldeval.detection.boxes import Letterbox, from_input, letterbox, nms, to_input
-from fieldeval.detection.data import (DegenerateBoxWarning, Sample, load_yolo_folder, parse_yolo_labels,
-                                      read_image)
+from fieldeval.detection.data import DegenerateBoxWarning, Sample, load_yolo_folder, parse_yolo_labels, read_image
 from fieldeval.detection.metrics import best_f1_confidence, coco_map, interpolated_ap, prf_at
 from fieldeval.errors import FieldevalError
 

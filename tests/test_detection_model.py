@@ -179,5 +179,6 @@ def test_fine_tuning_starts_from_the_given_model(tmp_path):
     note = _init_from(m, tmp_path / "a.pt")
     assert note["tensors_loaded"] == note["tensors"] == len(a)
     assert all(torch.equal(m.state_dict()[k], a[k]) for k in a)
-    other = GridDetector(default_arch(1, [[5, 5], [9, 9], [15, 15]], 64, widths=(4, 8, 8, 16, 32), blocks=SMALL["blocks"]))
+    other = GridDetector(default_arch(1, [[5, 5], [9, 9], [15, 15]], 64, widths=(4, 8, 8, 16, 32),
+                                      blocks=SMALL["blocks"]))
     assert _init_from(other, tmp_path / "a.pt")["tensors_loaded"] < len(a)     # only the matching shapes

@@ -11,6 +11,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from logfactory import write_tiny_log
+from test_detection_model import SMALL, synthetic
 
 from fieldeval.config import load_pipeline
 from fieldeval.detection import cli
@@ -20,8 +22,6 @@ from fieldeval.logs.reader import open_log
 from fieldeval.pipeline import stage_key
 from fieldeval.stages.detect import detect as detect_stage
 from fieldeval.stages.read import read as read_stage
-from logfactory import write_tiny_log
-from test_detection_model import SMALL, synthetic
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -158,7 +158,8 @@ def test_table5_rows_keep_timing_apart(tmp_path, tiny_model):
     from fieldeval.detection.table5 import COLUMNS, table5_rows
 
     write_tiny_log(tmp_path / "log.mcap", 6)
-    section = {**load_pipeline(ROOT / "pipelines" / "zhou2021.toml").detect.to_dict(), "model": str(tiny_model), "threads": 1}
+    section = {**load_pipeline(ROOT / "pipelines" / "zhou2021.toml").detect.to_dict(), "model": str(tiny_model),
+               "threads": 1}
     rows, fps_rows = table5_rows([tmp_path / "log.mcap"], section, sizes_px=(64, 128))
     assert [r["model"].split()[0] for r in rows] == ["exg-otsu", "exg-improved", "cnn", "cnn", "paper:"]
     assert [r["input_size_px"] for r in rows[2:4]] == [64, 128]

@@ -12,7 +12,6 @@ from fieldeval.detection.scenes import group_folds, homography_inliers, scene_gr
 from fieldeval.detection.train import validation_split
 
 
-
 def textured(seed: int, shift=(0, 0), size=(240, 320)) -> np.ndarray:
     """A random blob texture (a 'scene'); ``shift`` moves the view over it."""
     rng = np.random.default_rng(seed)
@@ -28,7 +27,8 @@ def img_sample(img, name, group=""):
 
 
 def test_shifted_views_of_one_scene_group_together():
-    views = [textured(1), textured(2), textured(1, (10, -15)), textured(3), textured(2, (-20, 5)), textured(1, (25, 20))]
+    views = [textured(1), textured(2), textured(1, (10, -15)), textured(3), textured(2, (-20, 5)),
+             textured(1, (25, 20))]
     inl = homography_inliers(views)
     assert inl[0, 2] >= 25 and inl[0, 5] >= 25 and inl[1, 4] >= 25
     assert inl[0, 1] < 25 and inl[0, 3] < 25 and inl[1, 3] < 25

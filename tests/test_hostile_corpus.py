@@ -385,8 +385,8 @@ def _truncate(p: Path) -> None:
 
 
 def _cache_warnings(res: Result) -> list[str]:
-    """stderr lines about the cache (not the "fieldeval run: LOG -> OUT/metrics.json" header)."""
-    return [ln for ln in _lines(res.stderr) if "cache" in ln.lower() and " -> " not in ln]
+    """stderr lines about the cache (not the "fieldeval run: ..." lines saying what was written)."""
+    return [ln for ln in _lines(res.stderr) if "cache" in ln.lower() and not ln.startswith("fieldeval run: ")]
 
 
 CACHE_DAMAGE = {

@@ -250,7 +250,8 @@ def test_point_cloud_errors_name_the_file(tmp_path):
         b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nend_header\n1\n2\n"
     )
     (tmp_path / "cut.ply").write_bytes(
-        b"ply\nformat binary_little_endian 1.0\nelement vertex 9\nproperty float x\nproperty float y\nproperty float z\nend_header\n\0\0"
+        b"ply\nformat binary_little_endian 1.0\nelement vertex 9\n"
+        b"property float x\nproperty float y\nproperty float z\nend_header\n\0\0"
     )
     (tmp_path / "x.obj").write_text("v 1 2 3\n")
     for name, pattern in [("bad.xyz", "cannot read"), ("bad.ply", "x, y, z"), ("cut.ply", "truncated"),
@@ -423,18 +424,18 @@ def test_deposit_map_sums_the_mass():
 
 
 def test_sweep_is_seeded_row_independent_and_xi_falls_with_height(tmp_path):
-    rows = sweep.run_sweep([0.1, 0.3], [10, 30], 3, seed=4)
+    rows = sweep.run(sweep.SweepSpec(heights_m=(0.1, 0.3), droplet_counts=(10, 30), repeats=3, seed=4))
     assert [(r["height_m"], r["droplets"]) for r in rows] == [(0.1, 10), (0.1, 30), (0.3, 10), (0.3, 30)]
     assert all(r["steps"] == 15 and r["repeats"] == 3 for r in rows)
     assert (
         rows[0]["deposition_rate"] > 2 * rows[2]["deposition_rate"] > 0
     )  # lower nozzle -> more on the plant
     assert all(0 < r["deposition_rate"] < 1 and r["cv"] > 0 for r in rows)
-    again = sweep.run_sweep([0.3], [30], 3, seed=4)
+    again = sweep.run(sweep.SweepSpec(heights_m=(0.3,), droplet_counts=(30,), repeats=3, seed=4))
     assert again == [rows[3]]
-    other = sweep.run_sweep([0.3], [30], 3, seed=5)
+    other = sweep.run(sweep.SweepSpec(heights_m=(0.3,), droplet_counts=(30,), repeats=3, seed=5))
     assert other[0]["deposition_rate"] != rows[3]["deposition_rate"]
-    paths = sweep.write_sweep_outputs(rows, tmp_path, seed=4, view_droplets=10)
+    paths = sweep.write_outputs(rows, tmp_path, sweep.SweepSpec(seed=4), view_droplets=10)
     assert set(paths) == {
         "csv",
         "fig11_sweep",
@@ -450,14 +451,15 @@ def test_sweep_is_seeded_row_independent_and_xi_falls_with_height(tmp_path):
 
 def test_sweep_rejects_bad_input():
     with pytest.raises(FieldevalError, match="spray height"):
-        sweep.run_sweep([-0.1], [10], 1)
+        sweep.run(sweep.SweepSpec(heights_m=(-0.1,), droplet_counts=(10,), repeats=1))
     with pytest.raises(FieldevalError, match="positive integer"):
-        sweep.run_sweep([0.2], [0], 1)
+        sweep.run(sweep.SweepSpec(heights_m=(0.2,), droplet_counts=(0,), repeats=1))
     with pytest.raises(FieldevalError, match="repeats"):
-        sweep.run_sweep([0.2], [10], 0)
+        sweep.run(sweep.SweepSpec(heights_m=(0.2,), droplet_counts=(10,), repeats=0))
 
 
 def test_sweep_spec_matches_the_keyword_form_and_is_frozen():
+    """The keyword wrappers (kept while ``spray/cli.py`` and ``papers/zhou2021.py`` call them) are the spec's path."""
     import dataclasses
 
     spec = sweep.SweepSpec(heights_m=(0.3, 0.1), droplet_counts=(10,), repeats=2, seed=4, speed_m_s=0.5)
@@ -480,7 +482,8 @@ def _plants():
 def test_stage_deposition_per_event():
     events = pd.DataFrame({
         "nozzle": [1, 2, 1, 0], "plant_id": [0, 1, 0, None],
-        "t_on_ns": [10**9, 2 * 10**9, 3 * 10**9, 4 * 10**9], "t_off_ns": [10**9 + 250_000_000, 2 * 10**9 + 200_000_000, 3 * 10**9 + 100_000_000, 4 * 10**9 + 50_000_000],
+        "t_on_ns": [10**9, 2 * 10**9, 3 * 10**9, 4 * 10**9],
+        "t_off_ns": [10**9 + 250_000_000, 2 * 10**9 + 200_000_000, 3 * 10**9 + 100_000_000, 4 * 10**9 + 50_000_000],
         "y_start_m": [1.38, 1.98, 3.50, 2.5], "y_end_m": [1.65, 2.20, 3.60, 2.55],
     })  # fmt: skip
     kw = dict(nozzle_height_m=0.3, speed_m_s=1.0, droplets_per_step=20, seed=1)
@@ -552,7 +555,8 @@ def test_cli_simulate_writes_json_and_figures(tmp_path, capsys):
     doc = json.loads(out.read_text())
     assert [r["height_m"] for r in doc["rows"]] == [0.2, 0.4]
     assert doc["parameters"]["steps"] == 15 and doc["parameters"]["flight"]["drag"] == "stokes"
-    assert doc["rows"] == json.loads(json.dumps(sweep.run_sweep([0.2, 0.4], [10], 2)))
+    spec = sweep.SweepSpec(heights_m=(0.2, 0.4), droplet_counts=(10,), repeats=2)
+    assert doc["rows"] == json.loads(json.dumps(sweep.run(spec)))
     assert (tmp_path / "figs" / "fig11_sweep.png").is_file()
     assert "height_m" in capsys.readouterr().out
 
@@ -565,7 +569,8 @@ def test_cli_stain_pattern_and_plant_file(tmp_path):
     np.save(tmp_path / "plant.npy", canopy.procedural_cabbage(2, n_points=20_000) * 1000.0)  # in mm
     out = tmp_path / "s.json"
     argv = ["spray", "simulate", "--heights", "0.2", "--droplets", "20", "--repeats", "1", "--pattern", "stain",
-            "--stain-image", str(tmp_path / "wsp.png"), "--plant", str(tmp_path / "plant.npy"), "--plant-scale", "0.001", "--json", str(out)]  # fmt: skip
+            "--stain-image", str(tmp_path / "wsp.png"), "--plant", str(tmp_path / "plant.npy"),
+            "--plant-scale", "0.001", "--json", str(out)]  # fmt: skip
     assert _cli(argv) == 0
     row = json.loads(out.read_text())["rows"][0]
     assert 0 < row["deposition_rate"] < 1

@@ -58,11 +58,6 @@ def cxcywh_to_xyxy(b: np.ndarray) -> np.ndarray:
     return np.concatenate([b[:, :2] - half, b[:, :2] + half], axis=1)
 
 
-def xyxy_to_cxcywh(b: np.ndarray) -> np.ndarray:
-    b = np.asarray(b, float).reshape(-1, 4)
-    return np.concatenate([(b[:, :2] + b[:, 2:]) / 2, b[:, 2:] - b[:, :2]], axis=1)
-
-
 def nms(boxes_xyxy: np.ndarray, scores: np.ndarray, iou_threshold: float, classes: np.ndarray | None = None,
         max_detections: int = 300) -> np.ndarray:
     """Indices kept by greedy NMS (OpenCV ``dnn.NMSBoxes``; per class with

@@ -31,11 +31,18 @@ ground size of a pixel those values are meant for): then they are converted the 
 
 from __future__ import annotations
 
+import itertools
+from collections.abc import Mapping
+from typing import TYPE_CHECKING, Any
+
 import cv2
 import numpy as np
 
 from ..errors import FieldevalError
-from ..stages.detect import excess_green, merge_by_centre_distance
+from .exg import excess_green, merge_by_centre_distance
+
+if TYPE_CHECKING:
+    from ..sections import Detect
 
 #: Defaults chosen by F1 on all 195 ARAL tobacco photos (640 x 480, plants of 100-400 px;
 #: in-sample F1 0.936, see benchmarks/detector_real_data.py for scene-held-out figures);
@@ -121,7 +128,7 @@ def merge_within_gap(boxes: np.ndarray, gap_px: float, width_px: int, height_px:
     merged = True
     while merged:
         merged = False
-        for i, j in ((i, j) for i in range(len(b)) for j in range(i + 1, len(b))):
+        for i, j in itertools.combinations(range(len(b)), 2):
             p, q = b[i], b[j]
             if inner(p) and inner(q) and near(p, q) and piece(p, q):
                 b[i] = [min(p[0], q[0]), min(p[1], q[1]), max(p[2], q[2]), max(p[3], q[3]), p[4] + q[4]]
@@ -203,17 +210,20 @@ def exg_improved_detector(**params: float):
     return detect
 
 
-def params_from(section: dict, scale: float = 1.0, metres_per_px: float | None = None) -> dict[str, float]:
-    """The improved-variant parameters from a pipeline ``[detect]`` section (its table
-    ``[detect.exg_improved]``; missing keys take :data:`DEFAULTS`) for an image of
-    ``scale`` times the camera's full resolution.
+def params_from(section: Mapping[str, Any] | Detect, scale: float = 1.0,
+                metres_per_px: float | None = None) -> dict[str, float]:
+    """The improved-variant parameters from a pipeline ``[detect]`` section (a typed
+    :class:`~fieldeval.sections.Detect` or its dict; its table ``[detect.exg_improved]``;
+    missing keys take :data:`DEFAULTS`) for an image of ``scale`` times the camera's full
+    resolution.
 
     Without ``metres_per_px`` every pixel size is multiplied by ``scale`` (areas by its
     square). With it (the ground size of one pixel of that image, from the camera model),
     the defaults' pixel sizes, and the section's own when it sets ``pixel_size_mm``, are
     multiplied instead by ``reference / metres_per_px`` (reference :data:`REFERENCE_PIXEL_MM`
     or ``pixel_size_mm``): the same size on the ground."""
-    given = dict(section.get("exg_improved") or {})
+    table = section.get("exg_improved") if isinstance(section, Mapping) else section.exg_improved
+    given = dict(table or {})
     own_mm = given.pop("pixel_size_mm", None)
     if own_mm is not None and not (isinstance(own_mm, (int, float)) and own_mm > 0):
         raise FieldevalError(f"[detect.exg_improved].pixel_size_mm must be a positive number, got {own_mm!r}")

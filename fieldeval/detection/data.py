@@ -13,9 +13,9 @@ A :class:`Sample` is one image with its boxes in pixel-edge coordinates of that 
 from __future__ import annotations
 
 import warnings
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable
 
 import cv2
 import numpy as np
@@ -75,7 +75,8 @@ def parse_yolo_labels(text: str, where: str, width_px: int, height_px: int,
             raise FieldevalError(f"{where}:{i}: not numbers: {line.strip()[:60]!r}") from None
         if c != int(c) or c < 0 or (n_classes is not None and c >= n_classes):
             limit = f" (the data set has {n_classes} classes)" if n_classes is not None else ""
-            raise FieldevalError(f"{where}:{i}: class {parts[0]!r} is not a class id 0..{'N-1' if n_classes is None else n_classes - 1}{limit}")
+            top = "N-1" if n_classes is None else n_classes - 1
+            raise FieldevalError(f"{where}:{i}: class {parts[0]!r} is not a class id 0..{top}{limit}")
         vals = np.array([cx, cy, w, h])
         if not np.isfinite(vals).all() or (vals < -0.01).any() or cx > 1.01 or cy > 1.01 or w > 1.01 or h > 1.01:
             raise FieldevalError(f"{where}:{i}: cx cy w h must be normalized to 0..1, got {parts[1:]}")
@@ -126,12 +127,6 @@ def image_files(root: Path) -> list[Path]:
     if not files:
         raise FieldevalError(f"data set {root}: images/ holds no .jpg/.jpeg/.png/.bmp file")
     return files
-
-
-def image_size(path: Path) -> tuple[int, int]:
-    """(width, height) of an image without keeping it (decodes it; raises if corrupt)."""
-    img = read_image(path)
-    return img.shape[1], img.shape[0]
 
 
 def load_yolo_folder(root: str | Path, *, load_images: bool = True,

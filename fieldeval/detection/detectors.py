@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import FieldevalError
+from ..sections import Detect
 
 CLASSICAL = ("exg-otsu", "exg-improved")
 
@@ -52,13 +53,12 @@ def classical(name: str, section: dict | None = None, scale: float = 1.0,
     section (default: the built-in defaults) for images of ``scale`` times full size, on flat
     ground of ``metres_per_px`` at full size: ``exg-otsu`` merges on it, ``exg-improved``
     converts its built-in pixel sizes to it (:func:`.classical.params_from`)."""
-    from ..config import DEFAULTS
-    from ..stages.detect import exg_otsu_detector, flat_ground
     from .classical import exg_improved_detector, params_from
+    from .exg import exg_otsu_detector, flat_ground
 
     if not (np.isfinite(metres_per_px) and metres_per_px > 0):
         raise FieldevalError(f"ground scale must be a positive number of metres per pixel, got {metres_per_px!r}")
-    sec = {**DEFAULTS["detect"], **(section or {})}
+    sec = {**Detect().to_dict(), **(section or {})}
     if name == "exg-otsu":
         p = {k: sec[k] for k in ("min_exg", "min_contrast_exg", "max_vegetation_fraction", "merge_distance_m",
                                  "merge_min_fill")}
@@ -152,14 +152,13 @@ def has_vegetation(image_bgr: np.ndarray) -> bool:
     """Whether ExG's trust test (default ``[detect]`` thresholds) finds vegetation in view."""
     import cv2
 
-    from ..config import DEFAULTS
-    from ..stages.detect import excess_green_signed, vegetation_split
+    from .exg import excess_green_signed, vegetation_split
 
     h, w = image_bgr.shape[:2]
     s = min(1.0, _CHECK_SIDE_PX / max(h, w))
     img = image_bgr if s == 1.0 else cv2.resize(image_bgr, (max(1, round(w * s)), max(1, round(h * s))),
                                                  interpolation=cv2.INTER_AREA)
-    d = DEFAULTS["detect"]
+    d = Detect().to_dict()
     return vegetation_split(excess_green_signed(img), min_contrast_exg=d["min_contrast_exg"],
                             max_vegetation_fraction=d["max_vegetation_fraction"]) is not None
 

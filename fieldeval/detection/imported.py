@@ -24,6 +24,7 @@ import numpy as np
 
 from ..errors import FieldevalError
 from .infer import postprocess, to_blob
+from .torch_state import torch_threads
 
 LAYOUTS = ("auto", "yolov5", "yolov8")
 
@@ -111,12 +112,11 @@ class ImportedDetector:
             except Exception as exc:
                 raise FieldevalError(f"model {self.path}: not a TorchScript file torch.jit.load can read "
                                      f"({type(exc).__name__}: {str(exc).splitlines()[0][:200]})") from None
-            if threads:
-                torch.set_num_threads(int(threads))
-            self.threads = torch.get_num_threads()
+            n_threads = int(threads) if threads else None   # set for each forward pass only
+            self.threads = n_threads or torch.get_num_threads()
 
             def run(blob):
-                with torch.inference_mode():
+                with torch_threads(n_threads), torch.inference_mode():
                     y = module(torch.from_numpy(blob))
                 if isinstance(y, (list, tuple)):
                     y = y[0]

@@ -15,6 +15,7 @@ import numpy as np
 
 from ..errors import FieldevalError
 from .boxes import Letterbox, cxcywh_to_xyxy, from_input, letterbox, nms
+from .torch_state import torch_threads
 
 MAX_DETECTIONS = 300
 
@@ -52,13 +53,14 @@ def _check_size(size_px: int, stride: int, what: str) -> int:
 
 
 class GridCnnDetector:
-    """A fieldeval model file as a detector (fused BN, eval mode, fixed thread count)."""
+    """A fieldeval model file as a detector (fused BN, eval mode, fixed thread count: ``threads``
+    torch threads during each forward pass, the caller's count restored after it)."""
 
     def __init__(self, path: str | Path, *, input_size_px: int | None = None, confidence: float | None = None,
                  nms_iou: float | None = None, threads: int | None = None):
         import torch
 
-        from ..pipeline import file_sha256
+        from ..io import file_sha256
         from .checkpoint import load_checkpoint
         from .detectors import model_domain
         from .model import GridDetector, fuse_conv_bn
@@ -67,13 +69,14 @@ class GridCnnDetector:
         header, state = load_checkpoint(self.path)
         self.header = header
         arch = header["arch"]
-        model = GridDetector(arch)
-        try:
-            model.load_state_dict(state)
-        except RuntimeError as exc:
-            raise FieldevalError(f"model {self.path}: weights do not fit the architecture in its header "
-                                 f"({str(exc).splitlines()[0]})") from None
-        self.model = fuse_conv_bn(model.eval())
+        with torch.random.fork_rng(devices=[]):   # new layers draw initial weights, replaced here: not the caller's RNG
+            model = GridDetector(arch)
+            try:
+                model.load_state_dict(state)
+            except RuntimeError as exc:
+                raise FieldevalError(f"model {self.path}: weights do not fit the architecture in its header "
+                                     f"({str(exc).splitlines()[0]})") from None
+            self.model = fuse_conv_bn(model.eval())
         self.classes = list(header["classes"])
         self.stride = int(arch["stride"])
         self.input_size_px = _check_size(input_size_px or header["input_size_px"], self.stride, f"model {self.path}")
@@ -81,9 +84,8 @@ class GridCnnDetector:
         self.nms_iou = float(header.get("nms_iou", 0.45) if nms_iou is None else nms_iou)
         self.domain = model_domain(header)     # "sim", "real" or None (unknown)
         self.sha256 = file_sha256(self.path)
-        if threads:
-            torch.set_num_threads(int(threads))
-        self.threads = torch.get_num_threads()
+        self._threads = int(threads) if threads else None   # set for each forward pass only
+        self.threads = self._threads or torch.get_num_threads()
         self._torch = torch
 
     def raw(self, blob: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -91,7 +93,7 @@ class GridCnnDetector:
         from .model import decode
 
         torch = self._torch
-        with torch.inference_mode():
+        with torch_threads(self._threads), torch.inference_mode():
             out = decode(self.model(torch.from_numpy(blob)), self.model.anchors, self.stride, self.model.n_classes)[0]
         out = out.numpy()
         return out[:, :4], out[:, 5:]

@@ -27,7 +27,8 @@ def ciou(a: torch.Tensor, b: torch.Tensor, eps: float = 1e-7) -> torch.Tensor:
     c = torch.max(a1, b1) - torch.min(a0, b0)
     c2 = (c ** 2).sum(-1) + eps
     rho2 = ((a[..., :2] - b[..., :2]) ** 2).sum(-1)
-    v = (4 / math.pi ** 2) * (torch.atan(b[..., 2] / (b[..., 3] + eps)) - torch.atan(a[..., 2] / (a[..., 3] + eps))) ** 2
+    v = (4 / math.pi ** 2) * (torch.atan(b[..., 2] / (b[..., 3] + eps))
+                              - torch.atan(a[..., 2] / (a[..., 3] + eps))) ** 2
     with torch.no_grad():
         alpha = v / (v - iou + (1 + eps))
     return iou - (rho2 / c2 + v * alpha)
@@ -38,7 +39,6 @@ def build_targets(targets: torch.Tensor, anchors_px: torch.Tensor, stride: int, 
 
     Returns ``image, anchor, gy, gx`` index tensors, the target boxes in grid units relative
     to their cell ``(m, 4)`` and their classes."""
-    na = anchors_px.shape[0]
     if targets.shape[0] == 0:
         z = torch.zeros(0, dtype=torch.long)
         return z, z, z, z, torch.zeros(0, 4), z

@@ -142,7 +142,8 @@ def decode(raw: torch.Tensor, anchors: torch.Tensor, stride: int, n_classes: int
 def fuse_conv_bn(model: nn.Module) -> nn.Module:
     """Fold every BatchNorm into the convolution before it (inference only; same outputs)."""
     for m in model.modules():
-        if isinstance(m, nn.Sequential) and len(m) >= 2 and isinstance(m[0], nn.Conv2d) and isinstance(m[1], nn.BatchNorm2d):
+        if (isinstance(m, nn.Sequential) and len(m) >= 2 and isinstance(m[0], nn.Conv2d)
+                and isinstance(m[1], nn.BatchNorm2d)):
             conv, bn = m[0], m[1]
             w = conv.weight
             std = (bn.running_var + bn.eps).sqrt()

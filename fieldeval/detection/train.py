@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import copy
 import math
-import random
 import sys
 import time
 from dataclasses import asdict, dataclass, field
@@ -24,6 +23,7 @@ from ..errors import FieldevalError
 from .augment import AugmentConfig, augment
 from .data import Sample, summary
 from .scenes import scene_groups, split_by_group
+from .torch_state import seeded_torch
 
 
 @dataclass
@@ -48,16 +48,6 @@ class TrainConfig:
     nms_iou: float = 0.45
     init_from: str = ""            # a fieldeval model file to start from (fine-tuning); "" = from scratch
     augment: AugmentConfig = field(default_factory=AugmentConfig)
-
-
-def seed_everything(seed: int, threads: int) -> None:
-    import torch
-
-    random.seed(seed)
-    np.random.seed(seed % 2**32)
-    torch.manual_seed(seed)
-    torch.set_num_threads(threads)
-    torch.use_deterministic_algorithms(True)
 
 
 def validation_split(samples: list[Sample], fraction: float, seed: int, *, blocks_per_log: int = 10
@@ -130,7 +120,7 @@ def _init_from(model, path: str | Path) -> dict:
     """Copy the tensors of a model file whose names and shapes match (a model trained on
     other data, e.g. the simulator's frames: the only kind of pretraining that needs no
     download)."""
-    from ..pipeline import file_sha256
+    from ..io import file_sha256
     from .checkpoint import load_checkpoint
 
     _, state = load_checkpoint(path)
@@ -143,7 +133,7 @@ def _init_from(model, path: str | Path) -> dict:
 
 def _param_groups(model, weight_decay: float):
     decay, no_decay = [], []
-    for name, p in model.named_parameters():
+    for p in model.parameters():
         (decay if p.ndim == 4 else no_decay).append(p)
     return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
 
@@ -154,20 +144,66 @@ def data_domain(samples: list[Sample]) -> str:
     return "sim" if samples and all(s.group for s in samples) else "real"
 
 
-def train(samples: list[Sample], classes: list[str], out_path: str | Path, cfg: TrainConfig = TrainConfig(), *,
+def train(samples: list[Sample], classes: list[str], out_path: str | Path, cfg: TrainConfig | None = None, *,
           val_samples: list[Sample] | None = None, data_label: str = "", progress: bool = True,
           log=None, domain: str | None = None) -> dict:
     """Train, keep the best EMA weights by validation mAP@50, pick the confidence that
     maximizes validation F1, write the model file; returns its header. ``domain`` (``sim``
-    / ``real``, recorded in the header) defaults to :func:`data_domain` of ``samples``."""
-    import torch
+    / ``real``, recorded in the header) defaults to :func:`data_domain` of ``samples``; ``cfg``
+    to ``TrainConfig()``.
 
-    from .anchors import kmeans_anchors
+    Torch's generator is seeded with ``cfg.seed`` and ``cfg.threads`` threads are used inside
+    a scope (:func:`.torch_state.seeded_torch`): the caller's torch random state, thread count
+    and deterministic-algorithms flag are as they were when this returns. Every other draw
+    comes from a ``numpy.random.Generator`` seeded with ``cfg.seed``."""
+    cfg = TrainConfig() if cfg is None else cfg
+    with seeded_torch(cfg.seed, cfg.threads):
+        return _train(samples, classes, out_path, cfg, val_samples=val_samples, data_label=data_label,
+                      progress=progress, log=log, domain=domain)
+
+
+def _train(samples: list[Sample], classes: list[str], out_path: str | Path, cfg: TrainConfig, *,
+           val_samples: list[Sample] | None, data_label: str, progress: bool, log, domain: str | None) -> dict:
+    """:func:`train`'s body, run inside its seeded scope."""
     from .checkpoint import half_rounded, save_checkpoint
-    from .loss import GridLoss
-    from .metrics import best_f1_confidence, coco_map
-    from .model import GridDetector, default_arch
+    from .metrics import best_f1_confidence
 
+    domain = _checked_domain(samples, cfg, domain)
+    rng = np.random.default_rng(cfg.seed)
+    train_set, val_set, how = _train_and_validation(samples, val_samples, cfg)
+    say = log or (lambda m: print(m, file=sys.stderr, flush=True))
+    say(f"train: {_describe(summary(train_set))}; validation ({how}): {_describe(summary(val_set))}")
+    model, init_note = _new_model(train_set, classes, cfg, say)
+    fit = _fit(model, train_set, val_set, len(classes), cfg, rng, progress)
+    best, epochs_run, stop_reason = fit["best"], fit["epochs_run"], fit["stop"]
+    best_state = half_rounded(fit["best_state"])          # the weights as the file will hold them
+    ema = fit["ema"]
+    ema.load_state_dict(best_state)
+    dets = predict(ema, val_set, cfg.input_size_px, nms_iou=cfg.nms_iou)
+    conf, f1 = best_f1_confidence(val_set, dets, n_classes=len(classes), floor=0.001)
+    header = {
+        "arch": model.arch, "classes": list(classes), "input_size_px": cfg.input_size_px, "confidence": round(conf, 6),
+        "nms_iou": cfg.nms_iou, "domain": domain,
+        "training": {
+            "data": data_label, "init_from": init_note, "seed": cfg.seed, "threads": cfg.threads,
+            "epochs_run": epochs_run,
+            "best_epoch": best["epoch"] + 1, "stop": stop_reason, "train_images": len(train_set),
+            "validation_images": len(val_set), "validation": how, "val_map50": best["map50"],
+            "val_map50_95": best["map50_95"], "val_f1": f1, "train_seconds": round(fit["seconds"], 1),
+            "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items() if k != "augment"},
+            "history_epoch_loss_map50_map50_95": fit["history"],
+            "augment": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg.augment).items()},
+        },
+    }
+    save_checkpoint(out_path, best_state, header)
+    say(f"train: stopped after {epochs_run} epochs ({stop_reason}) in {fit['seconds'] / 60:.1f} min; "
+        f"best epoch {best['epoch'] + 1}: "
+        f"val mAP@50 {best['map50']:.3f}, mAP@50:95 {best['map50_95']:.3f}, F1 {f1:.3f} at confidence {conf:.3f}")
+    return header
+
+
+def _checked_domain(samples: list[Sample], cfg: TrainConfig, domain: str | None) -> str:
+    """The training domain (``sim`` / ``real``); FieldevalError for settings that cannot train."""
     if cfg.input_size_px % 32:
         raise FieldevalError(f"input size {cfg.input_size_px} px must be a multiple of 32")
     if not samples:
@@ -176,8 +212,12 @@ def train(samples: list[Sample], classes: list[str], out_path: str | Path, cfg: 
         domain = data_domain(samples)
     if domain not in ("sim", "real"):
         raise FieldevalError(f"training domain must be 'sim' or 'real', got {domain!r}")
-    seed_everything(cfg.seed, cfg.threads)
-    rng = np.random.default_rng(cfg.seed)
+    return domain
+
+
+def _train_and_validation(samples: list[Sample], val_samples: list[Sample] | None, cfg: TrainConfig
+                          ) -> tuple[list[Sample], list[Sample], str]:
+    """Training and validation sets and how the split was made (:func:`validation_split`)."""
     if val_samples is None:
         tr_idx, va_idx, how = validation_split(samples, cfg.val_fraction, cfg.seed)
         train_set = [samples[i] for i in tr_idx]
@@ -186,11 +226,16 @@ def train(samples: list[Sample], classes: list[str], out_path: str | Path, cfg: 
         train_set, val_set, how = samples, val_samples, "given"
     if not val_set:
         val_set, how = train_set, "training set (nothing could be held out)"
-    say = log or (lambda m: print(m, file=sys.stderr, flush=True))
-    say(f"train: {_describe(summary(train_set))}; validation ({how}): {_describe(summary(val_set))}")
+    return train_set, val_set, how
+
+
+def _new_model(train_set: list[Sample], classes: list[str], cfg: TrainConfig, say):
+    """The untrained model (anchors by k-means on the boxes as the letterbox fits them into
+    the input), started from ``cfg.init_from`` when given; and the note on that start."""
+    from .anchors import kmeans_anchors
+    from .model import GridDetector, default_arch
 
     size = cfg.input_size_px
-    # anchors: k-means on the boxes as the letterbox fits them into the input
     wh = np.concatenate([(s.boxes_px[:, 2:] - s.boxes_px[:, :2]) * size / max(s.width_px, s.height_px)
                          for s in train_set if len(s.boxes_px)] or [np.zeros((0, 2))])
     anchors = kmeans_anchors(wh, cfg.n_anchors, cfg.seed)
@@ -200,13 +245,11 @@ def train(samples: list[Sample], classes: list[str], out_path: str | Path, cfg: 
     if cfg.init_from:
         init_note = _init_from(model, cfg.init_from)
         say(f"train: starting from {cfg.init_from} ({init_note['tensors_loaded']} of {init_note['tensors']} tensors)")
-    ema = copy.deepcopy(model).eval()
-    for p in ema.parameters():
-        p.requires_grad_(False)
-    loss_fn = GridLoss(arch["anchors_px"], arch["stride"], len(classes))
-    opt = torch.optim.AdamW(_param_groups(model, cfg.weight_decay), lr=cfg.lr, betas=(0.9, 0.999))
+    return model, init_note
 
-    n_batches = max(1, len(train_set) // cfg.batch_size)
+
+def _lr_schedule(cfg: TrainConfig, n_batches: int):
+    """Learning rate of update ``it``: linear warm-up, then cosine decay to 5 % of ``cfg.lr``."""
     total = cfg.epochs * n_batches
     warm = max(1, int(cfg.warmup_epochs * n_batches))
 
@@ -216,6 +259,38 @@ def train(samples: list[Sample], classes: list[str], out_path: str | Path, cfg: 
         q = (it - warm) / max(1, total - warm)
         return cfg.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * q)))
 
+    return lr_at
+
+
+def _ema_update(ema, model, decay: float) -> None:
+    """EMA weights <- decay * EMA + (1 - decay) * model (integer buffers copied)."""
+    import torch
+
+    with torch.no_grad():
+        for e, m in zip(ema.state_dict().values(), model.state_dict().values()):
+            if e.dtype.is_floating_point:
+                e.mul_(decay).add_(m.detach(), alpha=1 - decay)
+            else:
+                e.copy_(m)
+
+
+def _fit(model, train_set: list[Sample], val_set: list[Sample], n_classes: int, cfg: TrainConfig,
+         rng: np.random.Generator, progress: bool) -> dict:
+    """The training loop: ``best`` (validation mAP and epoch), ``best_state`` (its EMA
+    weights), ``ema`` (the EMA model), ``history``, ``epochs_run``, ``stop`` and ``seconds``."""
+    import torch
+
+    from .loss import GridLoss
+    from .metrics import coco_map
+
+    arch = model.arch
+    ema = copy.deepcopy(model).eval()
+    for p in ema.parameters():
+        p.requires_grad_(False)
+    loss_fn = GridLoss(arch["anchors_px"], arch["stride"], n_classes)
+    opt = torch.optim.AdamW(_param_groups(model, cfg.weight_decay), lr=cfg.lr, betas=(0.9, 0.999))
+    n_batches = max(1, len(train_set) // cfg.batch_size)
+    lr_at = _lr_schedule(cfg, n_batches)
     best = {"map50": -1.0, "map50_95": -1.0, "epoch": -1}
     best_state = copy.deepcopy(ema.state_dict())
     t0 = time.perf_counter()
@@ -225,38 +300,31 @@ def train(samples: list[Sample], classes: list[str], out_path: str | Path, cfg: 
     bar = None
     if progress:
         from tqdm import tqdm
-        bar = tqdm(total=total, desc="detector train", unit="batch", file=sys.stderr, dynamic_ncols=True)
+        bar = tqdm(total=cfg.epochs * n_batches, desc="detector train", unit="batch", file=sys.stderr,
+                   dynamic_ncols=True)
     aug_last = AugmentConfig(**{**asdict(cfg.augment), "mosaic": 0.0})
     for epoch in range(cfg.epochs):
         model.train()
         aug = cfg.augment if epoch < cfg.epochs - cfg.close_mosaic_epochs else aug_last
         order = rng.permutation(len(train_set))
         for b in range(n_batches):
-            it = epoch * n_batches + b
             for g in opt.param_groups:
-                g["lr"] = lr_at(it)
+                g["lr"] = lr_at(epoch * n_batches + b)
             idx = order[b * cfg.batch_size:(b + 1) * cfg.batch_size]
             if len(idx) < cfg.batch_size:          # small sets: fill the batch by wrapping around
                 idx = np.resize(order, cfg.batch_size)
-            x, t = _batch(train_set, idx, size, rng, aug)
+            x, t = _batch(train_set, idx, cfg.input_size_px, rng, aug)
             loss, parts = loss_fn(model(x), t)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
             opt.step()
             updates += 1
-            d = cfg.ema_decay * (1 - math.exp(-updates / 100))
-            with torch.no_grad():
-                for e, m in zip(ema.state_dict().values(), model.state_dict().values()):
-                    if e.dtype.is_floating_point:
-                        e.mul_(d).add_(m.detach(), alpha=1 - d)
-                    else:
-                        e.copy_(m)
+            _ema_update(ema, model, cfg.ema_decay * (1 - math.exp(-updates / 100)))
             if bar:
                 bar.update(1)
                 bar.set_postfix(loss=f"{float(loss.detach()):.3f}", map50=f"{max(best['map50'], 0):.3f}", refresh=False)
-        dets = predict(ema, val_set, size, nms_iou=cfg.nms_iou)
-        m = coco_map(val_set, dets, n_classes=len(classes))
+        m = coco_map(val_set, predict(ema, val_set, cfg.input_size_px, nms_iou=cfg.nms_iou), n_classes=n_classes)
         history.append([epoch + 1, round(float(loss.detach()), 4), round(m["map50"], 4), round(m["map50_95"], 4)])
         if (m["map50"], m["map50_95"]) > (best["map50"], best["map50_95"]):
             best = {**m, "epoch": epoch}
@@ -269,26 +337,5 @@ def train(samples: list[Sample], classes: list[str], out_path: str | Path, cfg: 
             break
     if bar:
         bar.close()
-    elapsed = time.perf_counter() - t0
-    best_state = half_rounded(best_state)          # the weights as the file will hold them
-    ema.load_state_dict(best_state)
-    dets = predict(ema, val_set, size, nms_iou=cfg.nms_iou)
-    conf, f1 = best_f1_confidence(val_set, dets, n_classes=len(classes), floor=0.001)
-    header = {
-        "arch": arch, "classes": list(classes), "input_size_px": size, "confidence": round(conf, 6),
-        "nms_iou": cfg.nms_iou, "domain": domain,
-        "training": {
-            "data": data_label, "init_from": init_note, "seed": cfg.seed, "threads": cfg.threads, "epochs_run": epoch + 1,
-            "best_epoch": best["epoch"] + 1, "stop": stop_reason, "train_images": len(train_set),
-            "validation_images": len(val_set), "validation": how, "val_map50": best["map50"],
-            "val_map50_95": best["map50_95"], "val_f1": f1, "train_seconds": round(elapsed, 1),
-            "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items() if k != "augment"},
-            "history_epoch_loss_map50_map50_95": history,
-            "augment": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg.augment).items()},
-        },
-    }
-    save_checkpoint(out_path, best_state, header)
-    say(f"train: stopped after {epoch + 1} epochs ({stop_reason}) in {elapsed / 60:.1f} min; "
-        f"best epoch {best['epoch'] + 1}: "
-        f"val mAP@50 {best['map50']:.3f}, mAP@50:95 {best['map50_95']:.3f}, F1 {f1:.3f} at confidence {conf:.3f}")
-    return header
+    return {"best": best, "best_state": best_state, "ema": ema, "history": history, "epochs_run": epoch + 1,
+            "stop": stop_reason, "seconds": time.perf_counter() - t0}

@@ -2,15 +2,15 @@
 
 mcap's own ``SeekingReader`` stops at the first bad chunk (``CRCValidationError``, a zstd
 error, ``struct.error``) and cannot open a file whose footer is cut off. Here a file is
-indexed either from its summary section or, when that is unreadable, by a linear scan of
-record headers (chunk payloads are skipped, not decompressed); each chunk is then loaded
-on its own (length checks, decompression, CRC), and a chunk that fails is reported as a
-:class:`Damage` and skipped. :func:`verify` does this for every chunk once, when the log
-opens, so all damage is known before anything is read. The lost messages are counted from
-the chunk's message-index records, which lie outside the chunk, else (a lower bound) from
-the part of the chunk that still decompresses, which also gives back schema and channel
-records that exist nowhere else. A file that ends at a record boundary without its summary
-has lost nothing that can be known.
+indexed (:mod:`.mcap_index`: from its summary section or, when that is unreadable, by a
+scan of record headers); each chunk is then loaded on its own (length checks,
+decompression, CRC), and a chunk that fails is reported as a :class:`Damage` and skipped.
+:func:`verify` does this for every chunk once, when the log opens, so all damage is known
+before anything is read. The lost messages are counted from the chunk's message-index
+records, which lie outside the chunk, else (a lower bound) from the part of the chunk that
+still decompresses, which also gives back schema and channel records that exist nowhere
+else. A file that ends at a record boundary without its summary has lost nothing that can
+be known.
 
 Messages come out in log-time order with ties broken by file position, through a heap
 that holds at most the chunks that overlap in time (usually one): constant memory.
@@ -23,268 +23,29 @@ import heapq
 import io
 import struct
 import zlib
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
-from typing import IO, Callable, Iterable, Iterator
+from typing import IO
 
 from mcap.data_stream import ReadDataStream
-from mcap.records import Channel, Metadata, Schema
+from mcap.records import Channel, Schema
 
-MAGIC = b"\x89MCAP0\r\n"
-
-OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE = 0x01, 0x02, 0x03, 0x04, 0x05
-OP_CHUNK, OP_MESSAGE_INDEX, OP_CHUNK_INDEX, OP_ATTACHMENT = 0x06, 0x07, 0x08, 0x09
-OP_ATTACHMENT_INDEX, OP_STATISTICS, OP_METADATA, OP_METADATA_INDEX = 0x0A, 0x0B, 0x0C, 0x0D
-OP_SUMMARY_OFFSET, OP_DATA_END = 0x0E, 0x0F
-
-_REC = struct.Struct("<BQ")          # opcode, record length
-_MSG = struct.Struct("<HIQQ")        # channel id, sequence, log time, publish time
-_CHUNK_HEAD = struct.Struct("<QQQI")  # start, end, uncompressed size, uncompressed crc
-_U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
-
-#: A run of un-chunked top-level messages is loaded in pieces of at most this size.
-RUN_BYTES = 4 * 1024 * 1024
-
-
-@dataclass
-class Unit:
-    """One loadable piece of the data section: a Chunk record, or a run of top-level
-    (un-chunked) records that is read straight from the file."""
-
-    offset: int                 # byte offset of the chunk record (or of the run)
-    length: int                 # bytes, including opcode and length prefix
-    start_ns: int
-    end_ns: int
-    is_chunk: bool = True
-    message_index_offsets: dict[int, int] = field(default_factory=dict)
-    channel_counts: dict[int, int] | None = None   # channel id -> messages, when known
-
-
-@dataclass(frozen=True)
-class Damage:
-    """A part of an MCAP file that could not be read."""
-
-    offset: int                 # byte offset where the damage starts
-    reason: str                 # e.g. "chunk CRC mismatch", "file ends inside a Chunk record"
-    start_ns: int | None        # log-time range of the lost messages, when known
-    end_ns: int | None
-    lost_by_channel: dict[int, int] | None   # None: count unknown
-    to_end_of_file: bool = False   # nothing after `offset` could be read
-    length: int | None = None      # bytes of the damaged unit (None: to the end of the file)
-    #: lower bound per channel, from the records that still parse (when the exact count is unknown)
-    partial_by_channel: dict[int, int] | None = None
-
-    @property
-    def lost(self) -> int | None:
-        return None if self.lost_by_channel is None else sum(self.lost_by_channel.values())
-
-
-@dataclass
-class McapIndex:
-    schemas: dict[int, Schema]
-    channels: dict[int, Channel]
-    units: list[Unit]                       # sorted by (start_ns, offset)
-    metadata: list[tuple[str, dict[str, str]]]
-    channel_counts: dict[int, int] | None   # from Statistics (None: absent)
-    start_ns: int | None
-    end_ns: int | None
-    damage: list[Damage]                    # found while indexing (scan mode) or verifying
-    from_summary: bool
-    #: channel id -> offset of the damaged chunk whose partly readable records gave its
-    #: channel record (only when no intact copy exists)
-    recovered_channels: dict[int, int] = field(default_factory=dict)
-    #: message counts the summary's Statistics record promised (None: no summary)
-    expected_counts: dict[int, int] | None = None
-    clean_end: bool = True                  # the file ends with a footer (False: cut at a record boundary)
-
-
-class UnitError(Exception):
-    """A chunk that cannot be read; the message says why."""
-
-
-def _read_exact(f: IO[bytes], offset: int, n: int) -> bytes:
-    f.seek(offset)
-    data = f.read(n)
-    if len(data) != n:
-        raise UnitError(f"file ends at byte {offset + len(data)}, {n - len(data)} bytes short")
-    return data
-
-
-def index_from_summary(f: IO[bytes], size: int) -> McapIndex | None:
-    """Index a healthy file from its summary section; None when the footer or summary is
-    missing, unreadable or has no chunk index (then :func:`index_by_scan` is needed)."""
-    from mcap.reader import SeekingReader
-
-    if size < 2 * len(MAGIC) + 9:
-        return None
-    try:
-        f.seek(size - len(MAGIC))
-        if f.read(len(MAGIC)) != MAGIC:
-            return None
-        f.seek(0)
-        summary = SeekingReader(f).get_summary()
-        if summary is None:
-            return None
-        if not _summary_crc_ok(f, size):
-            return None                          # damaged summary: the scan does not need it
-        stats = summary.statistics
-        has_messages = stats is None or stats.message_count > 0
-        if has_messages and not summary.chunk_indexes:
-            return None                          # un-chunked file: only a scan finds messages
-        used = set(stats.channel_message_counts) if stats is not None else set()
-        for ci in summary.chunk_indexes:
-            used.update(ci.message_index_offsets)
-        if (has_messages and not summary.channels) or not used <= set(summary.channels) or any(
-                c.schema_id and c.schema_id not in summary.schemas for c in summary.channels.values()):
-            return None                          # records only inside chunks (repeat_* off)
-        units = [Unit(ci.chunk_start_offset, ci.chunk_length, ci.message_start_time,
-                      ci.message_end_time, True, dict(ci.message_index_offsets))
-                 for ci in summary.chunk_indexes]
-        metadata = []
-        for mi in summary.metadata_indexes:
-            body = _read_exact(f, mi.offset, mi.length)
-            op, _ = _REC.unpack_from(body, 0)
-            if op != OP_METADATA:
-                return None
-            rec = Metadata.read(ReadDataStream(io.BytesIO(body[9:])))
-            metadata.append((rec.name, dict(rec.metadata)))
-    except Exception:       # any damage in footer/summary: fall back to the scan
-        return None
-    units.sort(key=lambda u: (u.start_ns, u.offset))
-    if stats is not None:
-        counts = dict(stats.channel_message_counts)
-        start = stats.message_start_time if stats.message_count else None
-        end = stats.message_end_time if stats.message_count else None
-    else:
-        counts = None
-        start = min((u.start_ns for u in units), default=None)
-        end = max((u.end_ns for u in units), default=None)
-    return McapIndex(dict(summary.schemas), dict(summary.channels), units, metadata, counts,
-                     start, end, [], True, expected_counts=counts)
-
-
-def _summary_crc_ok(f: IO[bytes], size: int) -> bool:
-    """The footer's summary CRC: all bytes from the summary start through the footer's
-    summary_offset_start field (0 = not written)."""
-    footer_at = size - len(MAGIC) - 29            # opcode, length, 8 + 8 + 4 bytes
-    head = _read_exact(f, footer_at, 29)
-    op, _, summary_start, _, crc = struct.unpack("<BQQQI", head)
-    if op != OP_FOOTER or not 0 < summary_start <= footer_at:
-        return op == OP_FOOTER and summary_start == 0
-    if crc == 0:
-        return True
-    f.seek(summary_start)
-    value, left = 0, footer_at + 25 - summary_start
-    while left > 0:
-        block = f.read(min(left, 1 << 20))
-        if not block:
-            return False
-        value = zlib.crc32(block, value)
-        left -= len(block)
-    return value == crc
-
-
-def _chunk_head(body: bytes) -> tuple[int, int, int, int, str, int]:
-    """(start, end, uncompressed size, crc, compression, records length) of a Chunk body."""
-    start, end, usize, crc = _CHUNK_HEAD.unpack_from(body, 0)
-    (clen,) = _U32.unpack_from(body, 28)
-    compression = bytes(body[32:32 + clen]).decode("utf-8")
-    (rlen,) = _U64.unpack_from(body, 32 + clen)
-    return start, end, usize, crc, compression, rlen
-
-
-def index_by_scan(f: IO[bytes], size: int) -> McapIndex:
-    """Index a file by walking its top-level records from the start, reading only record
-    headers (and small records). Stops at the footer, at the data-end record, or at the
-    first record that is cut off or unreadable, which is reported as damage."""
-    schemas: dict[int, Schema] = {}
-    channels: dict[int, Channel] = {}
-    units: list[Unit] = []
-    metadata: list[tuple[str, dict[str, str]]] = []
-    damage: list[Damage] = []
-    run: Unit | None = None
-    last_chunk: Unit | None = None
-    clean_end = True
-    pos = len(MAGIC)
-    f.seek(0)
-    if f.read(len(MAGIC)) != MAGIC:
-        raise UnitError("no MCAP magic at the start of the file")
-
-    def stop(reason: str, unit_start: int | None = None, unit_end: int | None = None) -> None:
-        damage.append(Damage(pos, reason, unit_start, unit_end, None, to_end_of_file=True))
-
-    while True:
-        f.seek(pos)
-        head = f.read(9)
-        if len(head) == 0:
-            clean_end = False      # cut at a record boundary (a recorder that stopped): nothing
-            break                  # known to be lost
-        if len(head) < 9:
-            stop("file ends inside a record header (truncated)")
-            break
-        op, length = _REC.unpack(head)
-        if op == 0 or OP_DATA_END < op < 0x80:      # 0x80..0xff: private records, skipped
-            stop(f"unreadable record (opcode 0x{op:02x})")
-            break
-        if pos + 9 + length > size:
-            if op == OP_CHUNK:
-                part = f.read(min(length, 64))
-                try:
-                    start, end, *_ = _chunk_head(part)
-                    stop("file ends inside a Chunk record (truncated)", start, end)
-                except Exception:
-                    stop("file ends inside a Chunk record (truncated)")
-            elif op == OP_MESSAGE_INDEX:
-                clean_end = False      # only an index is cut: every chunk before it is whole
-            else:
-                stop(f"file ends inside a record (opcode 0x{op:02x}, truncated)")
-            break
-        if op != OP_MESSAGE and op not in (OP_SCHEMA, OP_CHANNEL):
-            run = None
-        try:
-            if op == OP_CHUNK:
-                start, end, *_ = _chunk_head(f.read(min(length, 64 + 1024)))
-                last_chunk = Unit(pos, 9 + length, start, end, True)
-                units.append(last_chunk)
-            elif op == OP_MESSAGE_INDEX:
-                body = f.read(length)
-                (channel_id,) = _U16.unpack_from(body, 0)
-                if last_chunk is not None:
-                    last_chunk.message_index_offsets[channel_id] = pos
-            elif op in (OP_SCHEMA, OP_CHANNEL, OP_METADATA):
-                stream = ReadDataStream(io.BytesIO(f.read(length)))
-                if op == OP_SCHEMA:
-                    rec = Schema.read(stream)
-                    schemas[rec.id] = rec
-                elif op == OP_CHANNEL:
-                    rec = Channel.read(stream)
-                    channels[rec.id] = rec
-                else:
-                    rec = Metadata.read(stream)
-                    metadata.append((rec.name, dict(rec.metadata)))
-            elif op == OP_MESSAGE:
-                if length < _MSG.size:
-                    raise ValueError("message record too short")
-                channel_id, _, log_time, _ = _MSG.unpack(f.read(_MSG.size))
-                if run is None or run.length >= RUN_BYTES:
-                    run = Unit(pos, 0, log_time, log_time, False, {}, {})
-                    units.append(run)
-                run.length = pos + 9 + length - run.offset
-                run.start_ns = min(run.start_ns, log_time)
-                run.end_ns = max(run.end_ns, log_time)
-                run.channel_counts[channel_id] = run.channel_counts.get(channel_id, 0) + 1
-            elif op in (OP_DATA_END, OP_FOOTER):
-                break
-        except Exception as exc:
-            stop(f"unreadable record (opcode 0x{op:02x}: {type(exc).__name__})")
-            break
-        if op not in (OP_CHUNK, OP_MESSAGE_INDEX):
-            last_chunk = None      # message indexes follow their chunk directly
-        pos += 9 + length
-
-    units.sort(key=lambda u: (u.start_ns, u.offset))
-    return McapIndex(schemas, channels, units, metadata, None,
-                     min((u.start_ns for u in units), default=None),
-                     max((u.end_ns for u in units), default=None), damage, False, clean_end=clean_end)
+from .mcap_index import (
+    MSG,
+    OP_CHANNEL,
+    OP_CHUNK,
+    OP_DATA_END,
+    OP_MESSAGE,
+    OP_MESSAGE_INDEX,
+    OP_SCHEMA,
+    REC,
+    Damage,
+    McapIndex,
+    Unit,
+    UnitError,
+    chunk_head,
+    read_exact,
+)
 
 
 def _decompress(compression: str, payload: bytes, usize: int) -> bytes:
@@ -303,14 +64,14 @@ def _decompress(compression: str, payload: bytes, usize: int) -> bytes:
 
 def unit_records(f: IO[bytes], unit: Unit, validate_crc: bool = True) -> memoryview:
     """The records inside a unit (decompressed, CRC-checked); raises UnitError."""
-    raw = _read_exact(f, unit.offset, unit.length)
+    raw = read_exact(f, unit.offset, unit.length)
     if not unit.is_chunk:
         return memoryview(raw)
-    op, length = _REC.unpack_from(raw, 0)
+    op, length = REC.unpack_from(raw, 0)
     if op != OP_CHUNK or length != unit.length - 9:
         raise UnitError("chunk index points at something that is not this chunk")
     try:
-        _, _, usize, crc, compression, rlen = _chunk_head(raw[9:])
+        _, _, usize, crc, compression, rlen = chunk_head(raw[9:])
     except Exception as exc:
         raise UnitError(f"unreadable chunk header ({type(exc).__name__})") from None
     head = 9 + 32 + len(compression.encode()) + 8
@@ -339,7 +100,7 @@ def parse_records(data: memoryview, wanted: Callable[[int], bool] | None, start_
     pos, n = 0, len(data)
     lo = -1 if start_ns is None else start_ns
     hi = 1 << 64 if end_ns is None else end_ns
-    unpack_rec, unpack_msg = _REC.unpack_from, _MSG.unpack_from
+    unpack_rec, unpack_msg = REC.unpack_from, MSG.unpack_from
     while pos < n:
         if pos + 9 > n:
             raise UnitError(f"record header cut off at byte {pos} of the chunk")
@@ -349,11 +110,11 @@ def parse_records(data: memoryview, wanted: Callable[[int], bool] | None, start_
         if end > n:
             raise UnitError(f"record at byte {pos} of the chunk runs past its end")
         if op == OP_MESSAGE:
-            if length < _MSG.size:
+            if length < MSG.size:
                 raise UnitError(f"message record at byte {pos} of the chunk is too short")
             channel_id, _, log_time, _ = unpack_msg(data, body)
             if (wanted is None or wanted(channel_id)) and lo <= log_time <= hi:
-                out.append((log_time, pos, channel_id, data[body + _MSG.size:end]))
+                out.append((log_time, pos, channel_id, data[body + MSG.size:end]))
         elif op == OP_CHANNEL and on_channel is not None:
             on_channel(Channel.read(ReadDataStream(io.BytesIO(bytes(data[body:end])))))
         elif op == OP_SCHEMA and on_schema is not None:
@@ -372,8 +133,8 @@ def message_index_counts(f: IO[bytes], unit: Unit) -> dict[int, int] | None:
     counts = {}
     try:
         for channel_id, offset in unit.message_index_offsets.items():
-            head = _read_exact(f, offset, 9 + 6)
-            op, length = _REC.unpack_from(head, 0)
+            head = read_exact(f, offset, 9 + 6)
+            op, length = REC.unpack_from(head, 0)
             cid, nbytes = struct.unpack_from("<HI", head, 9)
             if op != OP_MESSAGE_INDEX or cid != channel_id or nbytes % 16 or nbytes + 6 > length:
                 return None
@@ -460,7 +221,7 @@ def unit_content(data: memoryview, partial: bool = False) -> UnitContent:
     pos, n = 0, len(data)
     counts = out.counts
     lo, hi = None, None
-    unpack_rec, unpack_msg = _REC.unpack_from, _MSG.unpack_from
+    unpack_rec, unpack_msg = REC.unpack_from, MSG.unpack_from
     try:
         while pos < n:
             if pos + 9 > n:
@@ -470,7 +231,7 @@ def unit_content(data: memoryview, partial: bool = False) -> UnitContent:
             if end > n:
                 raise UnitError(f"record at byte {pos} of the chunk runs past its end")
             if op == OP_MESSAGE:
-                if length < _MSG.size:
+                if length < MSG.size:
                     raise UnitError(f"message record at byte {pos} of the chunk is too short")
                 cid, _, t, _ = unpack_msg(data, pos + 9)
                 counts[cid] = counts.get(cid, 0) + 1
@@ -502,12 +263,12 @@ def partial_unit_records(f: IO[bytes], offset: int, size: int) -> memoryview:
     head = f.read(9)
     if len(head) < 9:
         return memoryview(b"")
-    op, length = _REC.unpack(head)
+    op, length = REC.unpack(head)
     raw = f.read(min(length, max(0, size - offset - 9)))
     if op != OP_CHUNK:
         return memoryview(raw) if op == OP_MESSAGE else memoryview(b"")
     try:
-        _, _, usize, _, compression, rlen = _chunk_head(raw)
+        _, _, usize, _, compression, rlen = chunk_head(raw)
     except Exception:
         return memoryview(b"")
     body = raw[32 + len(compression.encode()) + 8:][:rlen]

@@ -78,7 +78,8 @@ def height_figure(rows: list[dict]) -> Figure:
     fig = Figure(figsize=(6.2, 4))
     ax = fig.subplots()
     ax_cv = ax.twinx()
-    a = ax.errorbar(h, [_nan(r["deposition_rate"]) for r in rs], yerr=np.nan_to_num([_nan(r["deposition_rate_std"]) for r in rs]),
+    xi_std = np.nan_to_num([_nan(r["deposition_rate_std"]) for r in rs])
+    a = ax.errorbar(h, [_nan(r["deposition_rate"]) for r in rs], yerr=xi_std,
                     marker="o", capsize=2, color="tab:blue", label="deposition rate xi (left axis)")  # fmt: skip
     b = ax_cv.errorbar(h, [_nan(r["cv"]) for r in rs], yerr=np.nan_to_num([_nan(r["cv_std"]) for r in rs]),
                        marker="s", capsize=2, color="tab:orange", label="c_v (right axis)")  # fmt: skip
@@ -89,8 +90,9 @@ def height_figure(rows: list[dict]) -> Figure:
     ax_cv.tick_params(axis="y", colors="tab:orange")
     ax.grid(alpha=0.3)
     ax.legend(handles=[a, b], loc="upper right", fontsize=8)
-    finish(fig, f"Deposition rate xi (Eq 20: fraction of the sprayed mass on the plant, left axis) and c_v (Eq 21-22, right axis) against the spray "
-                f"height at {n_max} droplets per step; bars: +- 1 standard deviation over {_repeats(rs)} repeats.")
+    finish(fig, "Deposition rate xi (Eq 20: fraction of the sprayed mass on the plant, left axis) and c_v "
+                f"(Eq 21-22, right axis) against the spray height at {n_max} droplets per step; bars: +- 1 "
+                f"standard deviation over {_repeats(rs)} repeats.")
     return fig
 
 

@@ -105,6 +105,40 @@ def _ground_crossing(p0, v0, dt, tau, z0, z1, params, wind) -> tuple[np.ndarray,
     return s, p, v
 
 
+def _checked_droplets(pos_m, vel_m_s, diameter_m, ground_z_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Positions (N, 3), velocities (N, 3) and diameters (N,) as float copies, checked."""
+    pos = np.array(pos_m, dtype=float).reshape(-1, 3)
+    vel = np.array(vel_m_s, dtype=float).reshape(-1, 3)
+    diam = np.broadcast_to(np.asarray(diameter_m, dtype=float), (len(pos),)).copy()
+    n = len(pos)
+    if vel.shape != pos.shape:
+        raise FieldevalError(f"droplet positions {pos.shape} and velocities {vel.shape} differ in shape")
+    if n and (np.any(diam <= 0) or not np.all(np.isfinite(pos)) or not np.all(np.isfinite(vel))):
+        raise FieldevalError("droplets need finite positions and velocities and diameters > 0")
+    if n and np.any(pos[:, 2] < ground_z_m):
+        raise FieldevalError(f"droplets start below the ground (z < {ground_z_m} m)")
+    return pos, vel, diam
+
+
+def _step_dt(p0: np.ndarray, v0: np.ndarray, t0: np.ndarray, index: CloudIndex | None, params: FlightParams,
+             wind_speed: float, seg_max: float | None) -> np.ndarray:
+    """Step length (s) per airborne droplet: ``dt_max_s`` (never past ``max_time_s``), and
+    near the plant's bounding box short enough that one step moves at most ``seg_max``."""
+    dt = np.minimum(params.dt_max_s, params.max_time_s - t0)
+    if index is not None:
+        lo, hi = index.lo_m, index.hi_m
+        speed = np.sqrt(np.einsum("ij,ij->i", v0, v0))
+        margin = (
+            index.hit_radius_m
+            + (np.maximum(speed, wind_speed) + params.g_m_s2 * params.dt_max_s) * params.dt_max_s
+        )
+        near = np.ones(len(p0), dtype=bool)
+        for c in range(3):
+            near &= (p0[:, c] + margin >= lo[c]) & (p0[:, c] - margin <= hi[c])
+        dt = np.where(near, np.minimum(dt, seg_max / np.maximum(speed, 1e-12)), dt)
+    return dt
+
+
 def fly(
     pos_m: np.ndarray,
     vel_m_s: np.ndarray,
@@ -114,16 +148,8 @@ def fly(
 ) -> Landing:
     """Fly droplets (N, 3) positions, (N, 3) velocities, (N,) diameters until each one's life ends."""
     params.validate()
-    pos = np.array(pos_m, dtype=float).reshape(-1, 3)
-    vel = np.array(vel_m_s, dtype=float).reshape(-1, 3)
-    diam = np.broadcast_to(np.asarray(diameter_m, dtype=float), (len(pos),)).copy()
+    pos, vel, diam = _checked_droplets(pos_m, vel_m_s, diameter_m, params.ground_z_m)
     n = len(pos)
-    if vel.shape != pos.shape:
-        raise FieldevalError(f"droplet positions {pos.shape} and velocities {vel.shape} differ in shape")
-    if n and (np.any(diam <= 0) or not np.all(np.isfinite(pos)) or not np.all(np.isfinite(vel))):
-        raise FieldevalError("droplets need finite positions and velocities and diameters > 0")
-    if n and np.any(pos[:, 2] < params.ground_z_m):
-        raise FieldevalError(f"droplets start below the ground (z < {params.ground_z_m} m)")
     wind = np.asarray(params.wind_m_s, dtype=float)
     fate = np.full(n, AIRBORNE, dtype=np.int8)
     final = pos.copy()
@@ -132,9 +158,6 @@ def fly(
     seg_max = None
     if index is not None:
         seg_max = params.max_segment_m if params.max_segment_m is not None else 2.0 * index.hit_radius_m
-    lo = hi = None
-    if index is not None:
-        lo, hi = index.lo_m, index.hi_m
     wind_speed = float(np.linalg.norm(wind))
     stokes_tau = relaxation_time_s(
         diam, vel, wind, "stokes", rho_kg_m3=params.rho_kg_m3, mu_pa_s=params.mu_pa_s
@@ -143,17 +166,7 @@ def fly(
     ids = np.arange(n)
     p0, v0, d, t0, tau0 = pos, vel, diam, np.zeros(n), stokes_tau
     while ids.size:
-        dt = np.minimum(params.dt_max_s, params.max_time_s - t0)
-        if index is not None:
-            speed = np.sqrt(np.einsum("ij,ij->i", v0, v0))
-            margin = (
-                index.hit_radius_m
-                + (np.maximum(speed, wind_speed) + params.g_m_s2 * params.dt_max_s) * params.dt_max_s
-            )
-            near = np.ones(len(ids), dtype=bool)
-            for c in range(3):
-                near &= (p0[:, c] + margin >= lo[c]) & (p0[:, c] - margin <= hi[c])
-            dt = np.where(near, np.minimum(dt, seg_max / np.maximum(speed, 1e-12)), dt)
+        dt = _step_dt(p0, v0, t0, index, params, wind_speed, seg_max)
         if params.drag == "stokes":
             tau = tau0
         else:
