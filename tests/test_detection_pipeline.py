@@ -155,7 +155,7 @@ def test_cli_errors_name_the_file(tmp_path):
 
 
 def test_table5_rows_keep_timing_apart(tmp_path, tiny_model):
-    from fieldeval.detection.table5 import COLUMNS, table5_rows
+    from fieldeval.papers.nasir2023_table5 import COLUMNS, table5_rows
 
     write_tiny_log(tmp_path / "log.mcap", 6)
     section = {**load_pipeline(ROOT / "pipelines" / "zhou2021.toml").detect.to_dict(), "model": str(tiny_model),

@@ -9,10 +9,12 @@
 - :mod:`.boxes`, :mod:`.infer`: letterboxing, decoding, confidence threshold, NMS (OpenCV).
 - :mod:`.checkpoint`: model files = state dict + JSON header, read with weights_only.
 - :mod:`.imported`: users' YOLOv5/YOLOv8-style models exported to ONNX or TorchScript.
+- :mod:`.exg`: ExG + Otsu + components + merging on the ground (Zhou Eq 1-3), ``exg-otsu``.
 - :mod:`.classical`: the improved ExG variant (leaf-sized opening, area/texture filters).
 - :mod:`.metrics`, :mod:`.evaluate`: P, R, F1 (Nasir Eq 12-14), mAP@50 and mAP@50:95
   (pycocotools), FPS.
-- :mod:`.detectors`: a detector from a name or a model file; :mod:`.table5`: Nasir Table 5.
+- :mod:`.detectors`: a detector from a name or a model file (Nasir Table 5 is built in
+  :mod:`fieldeval.papers.nasir2023_table5`).
 - :mod:`.cli`: ``fieldeval detector train`` and ``fieldeval detector eval``.
 
 Every detector is a callable ``image_bgr (H x W x 3 uint8) -> (n, 5) float array`` of

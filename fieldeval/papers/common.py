@@ -35,8 +35,8 @@ SUMMARY_COLUMNS = ["experiment", "n_targets", "n_not_evaluated", "n_correct", "c
 #: What the run-summary columns mean (both papers' summary tables).
 SUMMARY_NOTE = ("correct_rate: share of the evaluated targets that a band of their own nozzle touched (Zhou's "
                 "correct spray action), with its Wilson 95 % interval; full_coverage_rate: the stricter share whose "
-                "whole length the bands covered without a gap; n_stray_sprays: bands that wetted no plant of their row; "
-                "saving: 1 - targeted / uniform volume over the same stretch; precision, recall, f1: the detector "
+                "whole length the bands covered without a gap; n_stray_sprays: bands that wetted no plant of their "
+                "row; saving: 1 - targeted / uniform volume over the same stretch; precision, recall, f1: the detector "
                 f"against the ground-truth boxes (IoU 0.5). Rates are fractions ({GLOSSARY}).")
 
 

@@ -41,7 +41,7 @@ def build(out_dir: Path, logs: list[str] | None, runs_dir: Path, progress: bool,
     say(progress, "boom hydraulics (Nasir Tables 4, 6, 7 and Fig 12) ...")
     written += write_hydraulics_tables(out_dir)  # tables 4, 6, 7, fig 12 (and a tables.json we replace)
     tables.update(hydraulics_tables())
-    from ..detection.table5 import write_table5
+    from .nasir2023_table5 import write_table5
 
     say(progress, f"detectors on the frames of {len(chosen)} log(s) (Nasir Table 5"
                    + (", with frames/s)" if timings else ")") + " ...")
@@ -77,7 +77,8 @@ def plot_fig12(path: str | Path) -> Path:
         t, p = trace(fig12_experiment(TABLE67_CLOSED, c)[0])
         ax_b.plot(t, p, lw=1.0, label=lab)
     for ax, title in ((ax_a, "(a) cascaded controller"), (ax_b, f"(b) {TABLE67_CLOSED} valves closed")):
-        ax.axhline(P_REF_PA / PA_PER_PSI, color="0.5", lw=0.6, ls="--", label=f"set point {P_REF_PA / PA_PER_PSI:.0f} psi")
+        ax.axhline(P_REF_PA / PA_PER_PSI, color="0.5", lw=0.6, ls="--",
+                   label=f"set point {P_REF_PA / PA_PER_PSI:.0f} psi")
         ax.set_xlabel("time (s)")
         ax.set_title(title)
         ax.legend(loc="lower right", fontsize=8)

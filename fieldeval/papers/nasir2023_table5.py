@@ -12,9 +12,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .data import load_log_samples
-from .detectors import classical, pipeline_cnn
-from .evaluate import evaluate_detector
+from ..config import load_pipeline
+from ..detection.data import load_log_samples
+from ..detection.detectors import classical, pipeline_cnn
+from ..detection.evaluate import evaluate_detector
+from ..logs.reader import open_log
+from ..report.tables import write_table
+from ..run import pipeline_for_log
 
 #: Nasir Table 5, YOLOv5n (6,500 training images, RTX 2070): mAP@50 0.91, F1 0.872, 67 FPS.
 PAPER_ROW = {"model": "paper: YOLOv5n (Nasir 2023)", "input_size_px": None, "precision": None, "recall": None,
@@ -55,11 +59,6 @@ def table5_rows(logs: list[str | Path], detect_section: dict, *, sizes_px=CNN_SI
 def write_table5(logs: dict[str, Path], out_dir: Path, timings: bool = False) -> tuple[list[dict], list[Path]]:
     """Write table5 (and with ``timings`` table5_fps) for the logs (the first one's pipeline
     [detect] section configures the detectors). Returns the quality rows and the files."""
-    from ..config import load_pipeline
-    from ..logs.reader import open_log
-    from ..report.tables import write_table
-    from ..run import pipeline_for_log
-
     paths = list(logs.values())
     with open_log(paths[0]) as log:
         section = load_pipeline(pipeline_for_log(log, None)).detect.to_dict()
