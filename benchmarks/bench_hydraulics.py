@@ -7,6 +7,10 @@ Measures, on one core, the best of ``--repeat`` runs of:
   * the paper tables (``table4_rows``, ``table6_rows``, ``table7_rows``) from cold;
   * the valve bench: writing the pulse log, reading it back, fitting Eq 4.
 
+  * the fixed cost of the compiled kernels in a fresh process (``kernels.py``): importing
+    numba, compiling the two kernels (empty numba cache), loading them from the cache; and the
+    loop's speed on the numba and on the pure-Python path.
+
 Usage: python benchmarks/bench_hydraulics.py [--seconds 10] [--repeat 5]
 Target: x real time >= 1000 for the simulation at dt = 1 ms.
 """
@@ -14,10 +18,41 @@ Target: x real time >= 1000 for the simulation at dt = 1 ms.
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
+
+#: Run in a fresh interpreter: the first-call costs of the kernels, then the loop speed.
+_FRESH = r"""
+import json, os, time
+t0 = time.perf_counter()
+import numpy as np
+from fieldeval.hydraulics import kernels
+from fieldeval.hydraulics.boom import BoomParams
+from fieldeval.hydraulics.control import make_controller
+from fieldeval.hydraulics.indices import lowpass_segments
+from fieldeval.hydraulics.simulate import simulate
+from fieldeval.units import PA_PER_PSI
+p = BoomParams(); cfg = make_controller("df_cascaded", p, 20 * PA_PER_PSI)
+n = 200_000
+a, nn = np.full((n, 5), 0.6), np.full(n, 3)
+out = {}
+def timed(key, fn, per=None):
+    t = time.perf_counter()
+    fn()
+    out[key] = (time.perf_counter() - t) / per * 1e9 if per else time.perf_counter() - t
+timed("import_numba_s", kernels.use_numba)
+timed("boom_first_call_s", lambda: simulate(a[:10], p, 0.001, controller=cfg, n_open=nn[:10]))
+x = np.random.default_rng(0).normal(size=n)
+timed("filter_first_call_s", lambda: lowpass_segments(x[:100], [0, 50, 100], 1000.0, 10.0, order=1))
+timed("boom_ns_per_step", lambda: simulate(a, p, 0.001, controller=cfg, n_open=nn), n)
+timed("filter_ns_per_sample", lambda: lowpass_segments(x, list(range(0, n + 1, 500)), 1000.0, 10.0, order=1), n)
+print(json.dumps(out))
+"""
 
 
 def one_core() -> None:
@@ -35,12 +70,37 @@ def best_of(fn, repeat: int) -> float:
     return best
 
 
+def fresh(env: dict) -> dict:
+    out = subprocess.run([sys.executable, "-c", _FRESH], env={**os.environ, **env}, capture_output=True,
+                         text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def kernel_costs() -> None:
+    """First-call and per-step costs of the kernels in fresh processes (module doc)."""
+    with tempfile.TemporaryDirectory() as cache:
+        runs = {"numba, empty cache (compiles)": {"FIELDEVAL_NUMBA": "1", "NUMBA_CACHE_DIR": cache},
+                "numba, cached": {"FIELDEVAL_NUMBA": "1", "NUMBA_CACHE_DIR": cache},
+                "pure Python (FIELDEVAL_NO_NUMBA=1)": {"FIELDEVAL_NO_NUMBA": "1"}}
+        print("kernels in a fresh process (import numba / first boom call / first filter call; "
+              "boom loop ns/step incl. numpy set-up, 200k steps; segment filter ns/sample):")
+        for label, env in runs.items():
+            r = fresh(env)
+            print(f"  {label:<36s} {r['import_numba_s']:6.3f} s {r['boom_first_call_s']:6.3f} s "
+                  f"{r['filter_first_call_s']:6.3f} s  {r['boom_ns_per_step']:7.0f} ns/step "
+                  f"{r['filter_ns_per_sample']:6.0f} ns/sample")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=10.0, help="simulated time per run")
     ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--kernels-only", action="store_true", help="only the kernels' fresh-process costs")
     args = ap.parse_args()
     one_core()
+    kernel_costs()
+    if args.kernels_only:
+        return
 
     import numpy as np
     import pandas as pd

@@ -2,7 +2,12 @@
 JPEG frames, for MCAP (fieldeval's chunk reader, and mcap's own decoded iteration for
 comparison) and for the same log converted to a ROS 2 bag (sqlite3) and a ROS 1 bag.
 
+``--signals LOG``: instead, the signal and ground-truth readers of the read stage on LOG
+(e.g. a sample log), seconds each, with the batch decoding of fixed-layout messages and the
+one read-ahead pass (as shipped) and with the per-message decoder (the fallback path).
+
     .venv/bin/python benchmarks/bench_read.py [--frames 2000] [--size 320x240] [--repeat 3]
+    .venv/bin/python benchmarks/bench_read.py --signals sample_logs/zhou2021_E2.mcap
 """
 
 from __future__ import annotations
@@ -57,12 +62,53 @@ def best_rate(fn, n: int, repeat: int) -> float:
     return n / best
 
 
+def read_signals(path: Path) -> dict[str, float]:
+    """Seconds of each reader of the read stage on one open log, in the stage's order."""
+    from fieldeval.logs import ground_truth, signals
+
+    out = {}
+    with open_log(path) as log:
+        for name, fn in (("wheels", signals.read_wheels), ("pressure", signals.read_pressure),
+                         ("pump", signals.read_pump), ("gt_pose", signals.read_gt_pose),
+                         ("valves", signals.read_valves), ("gt_plants", ground_truth.read_gt_plants),
+                         ("gt_boxes", ground_truth.read_gt_boxes), ("gt_stains", ground_truth.read_gt_stains),
+                         ("camera_info", signals.read_camera_info)):
+            t = time.perf_counter()
+            fn(log)
+            out[name] = time.perf_counter() - t
+    return out
+
+
+def bench_signals(path: Path, repeat: int) -> None:
+    from fieldeval.logs import cdr, ground_truth
+
+    def best():
+        runs = [read_signals(path) for _ in range(repeat)]
+        return {k: min(r[k] for r in runs) for k in runs[0]}
+
+    fast = best()
+    real_fixed, real_string = cdr.decode_fixed, ground_truth.cdr_string
+    cdr.decode_fixed, ground_truth.cdr_string = (lambda payloads, spec: None), (lambda buf: None)
+    try:
+        slow = best()
+    finally:
+        cdr.decode_fixed, ground_truth.cdr_string = real_fixed, real_string
+    print(f"{path.name}: readers of the read stage, best of {repeat}, s (batch+read-ahead / per message)")
+    for k in fast:
+        print(f"  {k:<12s} {fast[k]:7.4f} {slow[k]:7.4f}")
+    print(f"  {'total':<12s} {sum(fast.values()):7.4f} {sum(slow.values()):7.4f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=2000)
     ap.add_argument("--size", default="320x240")
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--signals", metavar="LOG", help="time the signal readers on LOG instead")
     a = ap.parse_args()
+    if a.signals:
+        bench_signals(Path(a.signals), a.repeat)
+        return
     w, h = (int(v) for v in a.size.split("x"))
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)

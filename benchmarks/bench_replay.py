@@ -1,14 +1,23 @@
-"""Replay throughput and memory (issue: end-to-end deterministic replay).
+"""Replay speed and memory on one core (issue 12), in one run:
 
-Measures, on one core:
-  * decode-only throughput: iterating the log's frames and JPEG-decoding them (same decode
-    settings as the pipeline), frames/s;
-  * full replay throughput: ``run_log`` with a cold cache, frames/s and x real time, and
-    its ratio to decode-only;
-  * peak RSS of a replay (separate process) for a log and for the same scenario 10x longer.
+  * whole process: ``fieldeval run LOG --quiet`` in a fresh process (start-up, imports, numba
+    kernels and all), wall time, x real time, peak RSS;
+  * in-process: ``run_log`` in this (warm) process, with its stage seconds;
+  * decode-only: a plain loop over the same frames (the log reader + ``cv2.imdecode`` at the
+    pipeline's reduced size, the pipeline's decode), and the ratio decode-only / whole process
+    (1.0 = the replay costs no more than decoding its frames);
+  * a table of whole-process time and peak RSS for several log lengths (``--lengths``).
 
-Usage: python benchmarks/bench_replay.py [--scenario zhou2021_E2] [--width 640 --height 480 --fps 30]
-Targets: >= 30x real time at 640x480 30 fps, >= 0.8 of decode-only throughput, RSS ratio <= 1.2.
+Times are wall seconds and CPU seconds (user + system of the process; on a shared machine
+the CPU figure is the one that other people's load disturbs least).
+
+Logs are made with ``fieldeval simulate --scenario S --length-factor N --width W --height H
+--fps F`` into ``--logs`` (kept there and reused; the 16x one takes minutes to generate).
+
+Usage (one core):
+    taskset -c 0 .venv/bin/python benchmarks/bench_replay.py [--lengths 1,4,16] [--main 4]
+        [--scenario zhou2021_E2] [--width 640 --height 480 --fps 30] [--logs /tmp/fieldeval-bench]
+Targets: >= 30x real time and >= 0.8 of decode-only on the 4x log; peak RSS 10x log <= 1.1x.
 """
 
 from __future__ import annotations
@@ -16,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -24,106 +34,152 @@ from pathlib import Path
 
 
 def one_core() -> None:
+    """This process (and its children) on one CPU, one OpenCV / BLAS thread."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+
+
+def fieldeval_cmd() -> list[str]:
+    """What the ``fieldeval`` console script runs, with this interpreter (so that PYTHONPATH
+    and the current folder pick the same fieldeval as this process)."""
+    return [sys.executable, "-c", "import sys; from fieldeval.cli import main; sys.exit(main())"]
+
+
+def make_log(args, factor: float) -> Path:
+    path = Path(args.logs) / f"{args.scenario}_{factor:g}x_{args.width}x{args.height}_{args.fps:g}fps.mcap"
+    if not path.exists():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".partial.mcap")
+        subprocess.run([*fieldeval_cmd(), "simulate", "--scenario", args.scenario, "--length-factor", f"{factor:g}",
+                        "--width", str(args.width), "--height", str(args.height), "--fps", f"{args.fps:g}",
+                        "--out", str(tmp)], check=True, stdout=subprocess.DEVNULL)
+        tmp.rename(path)
+    return path
+
+
+def log_span_s(path: Path) -> tuple[float, int]:
+    """(duration in s, frames) of a log."""
+    from fieldeval.logs.reader import open_log
+
+    with open_log(path) as log:
+        frames = log.topics()["/camera/image/compressed"].message_count
+        return (log.end_ns - log.start_ns) / 1e9, frames
+
+
+def whole_process(path: Path) -> dict:
+    """``fieldeval run LOG --quiet`` in a fresh process: wall s and peak RSS (MiB, its own)."""
+    with tempfile.TemporaryDirectory() as out:
+        t0 = time.perf_counter()
+        p = subprocess.Popen([*fieldeval_cmd(), "run", str(path), "--out", out, "--quiet"],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        _, status, usage = os.wait4(p.pid, 0)
+        wall = time.perf_counter() - t0
+        err = p.stderr.read().decode(errors="replace")
+        p.stderr.close()
+        p.returncode = os.waitstatus_to_exitcode(status)
+        if p.returncode != 0:
+            raise SystemExit(f"fieldeval run {path} failed ({p.returncode}): {err[-2000:]}")
+    return {"wall_s": wall, "cpu_s": usage.ru_utime + usage.ru_stime, "rss_mib": usage.ru_maxrss / 1024}
+
+
+def decode_only(path: Path) -> tuple[float, float]:
+    """Wall and CPU seconds of the plain loop: read every frame, decode it at the pipeline's
+    reduction."""
     import cv2
-
-    cv2.setNumThreads(1)
-
-
-def decode_only(log_path: Path, reduction: int) -> tuple[int, float]:
     import numpy as np
 
     from fieldeval.logs import images
     from fieldeval.logs.reader import open_log
-    from fieldeval.stages.detect import decode_frame
 
-    t0 = time.perf_counter()
+    try:
+        from fieldeval.logs.decode import decode_frame, decode_reduction_for
+    except ImportError:                                  # before the decode module split
+        from fieldeval.stages.detect import decode_frame, decode_reduction_for
+    from fieldeval.config import load_pipeline
+    from fieldeval.run import pipeline_for_log
+
+    cv2.setNumThreads(1)
+    with open_log(path) as log:
+        pipe = load_pipeline(pipeline_for_log(log, None))
+        detect = pipe.detect if hasattr(pipe, "detect") else pipe["detect"]
+        reduction = decode_reduction_for(next(images.iter_frames(log)), detect)
+    t0, c0 = time.perf_counter(), time.process_time()
     n = 0
-    with open_log(log_path) as log:
-        for frame in images.iter_frames(log, "/camera/image/compressed"):
+    with open_log(path) as log:
+        for frame in images.iter_frames(log):
             img = decode_frame(frame, reduction)
             n += img is not None and bool(np.any(img[:1, :1] >= 0))
-    return n, time.perf_counter() - t0
+    return time.perf_counter() - t0, time.process_time() - c0
 
 
-def replay_rss(log_path: Path) -> dict:
-    """Run one replay in a fresh process; return its peak RSS (MiB) and wall time.
+def in_process(path: Path) -> tuple[float, float, dict]:
+    """Wall and CPU seconds of ``run_log`` in this process, and its stage seconds."""
+    from fieldeval.run import run_log
 
-    Peak RSS is the child's VmHWM (/proc/self/status), which starts afresh at exec;
-    getrusage's ru_maxrss would carry over this parent's peak across the exec."""
-    code = ("import sys, json, time, tempfile; from fieldeval.run import run_log;"
-            "t=time.perf_counter(); m=run_log(sys.argv[1], tempfile.mkdtemp());"
-            "hwm=[l for l in open('/proc/self/status') if l.startswith('VmHWM')][0].split()[1];"
-            "print(json.dumps({'rss_mib': int(hwm)/1024, 'wall_s': time.perf_counter()-t,"
-            "'frames': m['performance']['frames']}))")
-    out = subprocess.run([sys.executable, "-c", code, str(log_path)], check=True, capture_output=True, text=True)
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    with tempfile.TemporaryDirectory() as out:
+        t0, c0 = time.perf_counter(), time.process_time()
+        m = run_log(path, out)
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    m = getattr(m, "metrics", m)
+    return wall, cpu, m["performance"]["stage_seconds"]
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
     ap.add_argument("--scenario", default="zhou2021_E2")
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--height", type=int, default=480)
     ap.add_argument("--fps", type=float, default=30.0)
-    ap.add_argument("--length-factor", type=float, default=1.0)
-    ap.add_argument("--no-rss", action="store_true", help="skip the memory part")
+    ap.add_argument("--lengths", default="1,4,16", help="length factors of the RSS/time table")
+    ap.add_argument("--main", type=float, default=4.0, help="length factor of the headline figures")
+    ap.add_argument("--logs", default=str(Path(tempfile.gettempdir()) / "fieldeval-bench"),
+                    help="folder of the generated logs (reused)")
+    ap.add_argument("--json", metavar="OUT", help="also write the figures as JSON")
     args = ap.parse_args()
     one_core()
+    lengths = [float(v) for v in args.lengths.split(",") if v.strip()]
+    logs = {f: make_log(args, f) for f in sorted(set(lengths) | {args.main})}
 
-    from fieldeval.config import load_pipeline
-    from fieldeval.run import run_log
-    from fieldeval.sim import simulate
-
-    work = Path(tempfile.mkdtemp(prefix="fieldeval-bench-"))
-    log = work / f"{args.scenario}_{args.width}x{args.height}_{args.fps:g}fps.mcap"
-    info = simulate(args.scenario, log, width_px=args.width, height_px=args.height, fps=args.fps,
-                    length_factor=args.length_factor)
-    duration_s = float(info["duration_s"])
-    print(f"log: {log.name}: {info['n_frames']} frames, {duration_s:.1f} s, {log.stat().st_size / 1e6:.1f} MB")
-
-    from fieldeval.logs import images
-    from fieldeval.logs.reader import open_log
-    from fieldeval.run import pipeline_for_log
-    from fieldeval.stages.detect import decode_reduction_for
-    import fieldeval.hydraulics.replay  # noqa: F401  (import time is start-up, not throughput)
-
-    with open_log(log) as lg:
-        params = load_pipeline(pipeline_for_log(lg, None))["detect"]
-        reduction = decode_reduction_for(next(images.iter_frames(lg, "/camera/image/compressed")), params)
-    n_full, t_full = decode_only(log, 1)
-    n_dec, t_dec = decode_only(log, reduction)
-    t0 = time.perf_counter()
-    m = run_log(log, work / "run")
-    t_run = time.perf_counter() - t0
-    n = m["performance"]["frames"]
-    res = {
-        "frames": n,
-        "decode_only_full_fps": n_full / t_full,
-        "decode_reduction": reduction,
-        "decode_only_fps": n_dec / t_dec,
-        "replay_fps": n / t_run,
-        "replay_x_realtime": duration_s / t_run,
-        "replay_over_decode": (n / t_run) / (n_dec / t_dec),
-        "stage_seconds": m["performance"]["stage_seconds"],
-    }
-    print(f"decode only : {res['decode_only_full_fps']:8.0f} frames/s at full size, "
-          f"{res['decode_only_fps']:.0f} frames/s at 1/{reduction} (the pipeline's decode)")
-    print(f"full replay : {res['replay_fps']:8.0f} frames/s = {res['replay_x_realtime']:.1f}x real time "
-          f"= {res['replay_over_decode']:.2f} of decode-only")
-    print("stage seconds:", {k: round(v, 3) for k, v in res["stage_seconds"].items()})
-    if not args.no_rss:
-        long_log = work / "long.mcap"
-        simulate(args.scenario, long_log, width_px=args.width, height_px=args.height, fps=args.fps,
-                 length_factor=10 * args.length_factor)
-        a, b = replay_rss(log), replay_rss(long_log)
-        res.update(rss_mib=a["rss_mib"], rss_10x_mib=b["rss_mib"], rss_ratio=b["rss_mib"] / a["rss_mib"],
-                   frames_10x=b["frames"])
-        print(f"peak RSS    : {a['rss_mib']:.0f} MiB ({a['frames']} frames), {b['rss_mib']:.0f} MiB "
-              f"({b['frames']} frames): ratio {res['rss_ratio']:.2f}")
-    print(json.dumps({k: v for k, v in res.items() if k != "stage_seconds"}))
+    main_log = logs[args.main]
+    dur, frames = log_span_s(main_log)
+    whole = whole_process(main_log)
+    t_dec, c_dec = decode_only(main_log)
+    t_in, c_in, stages = in_process(main_log)
+    t_in2, c_in2, stages2 = in_process(main_log)          # warm: numba kernels and caches loaded
+    res = {"log": main_log.name, "frames": frames, "duration_s": dur,
+           "whole_process_s": whole["wall_s"], "whole_process_cpu_s": whole["cpu_s"],
+           "whole_process_x_realtime": dur / whole["wall_s"], "whole_process_x_realtime_cpu": dur / whole["cpu_s"],
+           "in_process_s": t_in, "in_process_cpu_s": c_in, "in_process_warm_s": t_in2, "in_process_warm_cpu_s": c_in2,
+           "decode_only_s": t_dec, "decode_only_cpu_s": c_dec,
+           "ratio_decode_over_whole": t_dec / whole["wall_s"], "ratio_decode_over_whole_cpu": c_dec / whole["cpu_s"],
+           "ratio_decode_over_in_process_cpu": c_dec / c_in2,
+           "stage_seconds": stages, "stage_seconds_warm": stages2, "table": []}
+    print(f"log {main_log.name}: {frames} frames, {dur:.1f} s  (wall s / CPU s of the process)")
+    print(f"whole process : {whole['wall_s']:7.2f} s / {whole['cpu_s']:6.2f} s = {dur / whole['wall_s']:5.1f}x / "
+          f"{dur / whole['cpu_s']:5.1f}x real time, peak RSS {whole['rss_mib']:.0f} MiB")
+    print(f"in process    : {t_in:7.2f} s / {c_in:6.2f} s first, {t_in2:.2f} s / {c_in2:.2f} s again")
+    print(f"decode only   : {t_dec:7.2f} s / {c_dec:6.2f} s; ratio decode/whole {t_dec / whole['wall_s']:.2f} / "
+          f"{c_dec / whole['cpu_s']:.2f}, decode/in-process (again, CPU) {c_dec / c_in2:.2f}")
+    print("stage seconds :", {k: round(v, 3) for k, v in stages.items()})
+    print("  (again)     :", {k: round(v, 3) for k, v in stages2.items()})
+    print(f"{'length':>6} {'frames':>7} {'log s':>7} {'wall s':>7} {'CPU s':>7} {'x real':>7} {'x CPU':>7} "
+          f"{'RSS MiB':>8} {'RSS / 1st':>9}")
+    first = None
+    for f in lengths:
+        d, n = log_span_s(logs[f])
+        w = whole if f == args.main else whole_process(logs[f])
+        first = first or w["rss_mib"]
+        row = {"length_factor": f, "frames": n, "duration_s": d, **w, "x_realtime": d / w["wall_s"],
+               "x_realtime_cpu": d / w["cpu_s"]}
+        res["table"].append(row)
+        print(f"{f:6g} {n:7d} {d:7.1f} {w['wall_s']:7.2f} {w['cpu_s']:7.2f} {d / w['wall_s']:7.1f} "
+              f"{d / w['cpu_s']:7.1f} {w['rss_mib']:8.0f} {w['rss_mib'] / first:9.2f}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(res, indent=1) + "\n")
+    if shutil.which("taskset") is None and not hasattr(os, "sched_setaffinity"):
+        print("note: could not pin to one core on this system")
 
 
 if __name__ == "__main__":

@@ -22,6 +22,7 @@ from fieldeval.hydraulics.boom import (BoomParams, nozzle_flow_lpm, open_count, 
 from fieldeval.hydraulics.replay import (control_metrics, evaluate_pressure, nozzle_volumes_l, resimulate,
                                          sprayed_volume_l)
 from fieldeval.hydraulics.simulate import simulate
+from fieldeval.papers.nasir2023 import plot_fig12, write_hydraulics_tables
 from fieldeval.units import NS, PA_PER_PSI
 
 P20 = 20.0 * PA_PER_PSI
@@ -557,13 +558,13 @@ def test_tables_6_7_have_the_papers_shape():
 
 def test_fig12_plot_and_table_files(tmp_path):
     pytest.importorskip("fieldeval.report.tables")
-    paths = ex.write_tables(tmp_path)
+    paths = write_hydraulics_tables(tmp_path)
     names = sorted(p.name for p in paths)
     assert names == sorted([f"table{n}.{e}" for n in (4, 6, 7) for e in ("md", "tex", "csv")]
                            + ["fig12_pressure.png", "tables.json"])
     png = (tmp_path / "fig12_pressure.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
-    ex.plot_fig12(tmp_path / "again.png")
+    plot_fig12(tmp_path / "again.png")
     assert (tmp_path / "again.png").read_bytes() == png
     import json
     j = json.loads((tmp_path / "tables.json").read_text())

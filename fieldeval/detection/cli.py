@@ -7,7 +7,10 @@ import math
 import sys
 
 from ..errors import FieldevalError
-from .detectors import PHOTO_METRES_PER_PX
+
+#: detectors.PHOTO_METRES_PER_PX (here so that building the parser imports no numpy; checked by
+#: tests/test_startup.py).
+PHOTO_METRES_PER_PX = 0.00075
 
 #: Default torch threads of ``detector eval``: on 2 shared cores, 2 threads collapse when
 #: another process is busy (measured: models/README.md, "Speed").

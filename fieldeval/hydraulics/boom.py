@@ -110,18 +110,63 @@ def nozzle_flow_lpm(pressure_pa, k):
     return np.asarray(k, float) * np.sqrt(np.clip(np.asarray(pressure_pa, float), 0.0, None))
 
 
+def _pchip_slopes(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Derivatives at the knots of the monotone cubic (Fritsch-Carlson PCHIP with Moler's
+    one-sided end rule): scipy's ``PchipInterpolator._find_derivatives``, its operations in its
+    order (tests/test_hydraulics_kernels.py checks bit-identity with scipy)."""
+    hk = x[1:] - x[:-1]
+    mk = (y[1:] - y[:-1]) / hk
+    if y.shape[0] == 2:
+        return np.array([mk[0], mk[0]])
+    smk = np.sign(mk)
+    condition = (smk[1:] != smk[:-1]) | (mk[1:] == 0) | (mk[:-1] == 0)
+    w1 = 2 * hk[1:] + hk[:-1]
+    w2 = hk[1:] + 2 * hk[:-1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        whmean = (w1 / mk[:-1] + w2 / mk[1:]) / (w1 + w2)
+    dk = np.zeros_like(y)
+    dk[1:-1][~condition] = 1.0 / whmean[~condition]
+
+    def edge(h0, h1, m0, m1):
+        d = ((2 * h0 + h1) * m0 - h0 * m1) / (h0 + h1)
+        if np.sign(d) != np.sign(m0):
+            return 0.0
+        if np.sign(m0) != np.sign(m1) and abs(d) > 3.0 * abs(m0):
+            return 3.0 * m0
+        return d
+
+    dk[0] = edge(hk[0], hk[1], mk[0], mk[1])
+    dk[-1] = edge(hk[-1], hk[-2], mk[-1], mk[-2])
+    return dk
+
+
+def pchip(x: np.ndarray, y: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """The monotone cubic through (x, y) at ``u`` in [x[0], x[-1]]: what
+    ``scipy.interpolate.PchipInterpolator(x, y)(u)`` gives, bit for bit (the cubic Hermite
+    coefficients and the power-sum evaluation of scipy's ``PPoly``), without importing scipy."""
+    d = _pchip_slopes(x, y)
+    dx = np.diff(x)
+    slope = np.diff(y) / dx
+    t = (d[:-1] + d[1:] - 2 * slope) / dx
+    c = (t / dx, (slope - d[:-1]) / dx - t, d[:-1], y[:-1])
+    i = np.clip(np.searchsorted(x, u, side="right") - 1, 0, len(x) - 2)   # [x_i, x_i+1), last closed
+    s = u - x[i]
+    res = 0.0 + c[3][i] * 1.0 * 1.0
+    res = res + c[2][i] * s * 1.0
+    res = res + c[1][i] * (s * s) * 1.0
+    return res + c[0][i] * (s * s * s) * 1.0
+
+
 @lru_cache(maxsize=32)
 def _pump_table(curve_pwm: tuple[float, ...], curve_lpm: tuple[float, ...], pwm_max: float,
                 step: float) -> np.ndarray:
-    from scipy.interpolate import PchipInterpolator
-
     x = np.asarray(curve_pwm, float)
     y = np.asarray(curve_lpm, float)
-    if len(x) < 2 or np.any(np.diff(x) <= 0) or np.any(np.diff(y) < 0):
+    if len(x) < 2 or not np.all(np.isfinite(x) & np.isfinite(y)) or np.any(np.diff(x) <= 0) or np.any(np.diff(y) < 0):
         raise FieldevalError("pump curve: PWM knots must increase and flows must not decrease "
                              f"(got pwm={list(curve_pwm)}, lpm={list(curve_lpm)})")
     u = np.arange(0.0, pwm_max + step / 2, step)
-    s = PchipInterpolator(x, y, extrapolate=False)(np.clip(u, x[0], x[-1]))
+    s = pchip(x, y, np.clip(u, x[0], x[-1]))
     s[u <= x[0]] = y[0]
     if u[-1] > x[-1] and len(x) >= 2:          # beyond the last knot: its last segment's slope
         slope = (y[-1] - y[-2]) / (x[-1] - x[-2])

@@ -7,10 +7,10 @@ import argparse
 from pathlib import Path
 
 from ..errors import FieldevalError
-from ..io import write_json
 
 
 def cmd_fit(args: argparse.Namespace) -> int:
+    from ..io import write_json
     from .valve_rsm import FACTORS, TERMS, fit_rsm, load_trials
 
     trials = load_trials(args.input)
@@ -90,6 +90,7 @@ def read_table4_log(path: str | Path) -> dict:
 
 
 def cmd_identify(args: argparse.Namespace) -> int:
+    from ..io import write_json
     from .identify import NASIR_TABLE4, identify_steady_state, steady_states
 
     t = read_table4_log(args.log)

@@ -280,8 +280,6 @@ def ultimate_gain(params, p_ref_pa: float, n_open: int | None = None, rate_hz: f
                   filter_cutoff_hz: float = 20.0) -> tuple[float, float]:
     """Ziegler-Nichols ultimate point of a P controller on the boom pressure:
     K_u (PWM per Pa) = 1/|G(j w180)| and T_u = 2 pi / w180 at the phase crossover."""
-    from scipy.optimize import brentq
-
     G, _ = linearized_loop(params, p_ref_pa, n_open, rate_hz, filter_cutoff_hz)
     w = np.logspace(-1, np.log10(math.pi * rate_hz), 4000)
     ph = np.unwrap(np.angle(G(w)))
@@ -296,6 +294,57 @@ def ultimate_gain(params, p_ref_pa: float, n_open: int | None = None, rate_hz: f
 
     w180 = brentq(f, w[i], w[i + 1], xtol=1e-10)
     return float(1.0 / abs(G(w180))), float(2 * math.pi / w180)
+
+
+#: scipy.optimize.brentq's default relative tolerance, 4 machine epsilons.
+BRENTQ_RTOL = 4 * 2.220446049250313e-16
+
+
+def brentq(f, xa: float, xb: float, xtol: float = 2e-12, rtol: float = BRENTQ_RTOL, maxiter: int = 100) -> float:
+    """A root of ``f`` in [xa, xb] (f(xa), f(xb) of opposite signs) by Brent's method (Brent 1973,
+    ch. 4): scipy.optimize.brentq's C implementation, its operations in its order, so the root is
+    bit for bit scipy's (tests/test_hydraulics_kernels.py), without importing scipy.optimize."""
+    xpre, xcur = float(xa), float(xb)
+    xblk = fblk = spre = scur = 0.0
+    fpre, fcur = float(f(xpre)), float(f(xcur))
+    if math.isnan(fpre) or math.isnan(fcur):
+        raise FieldevalError(f"brentq: the function is NaN at a bracket end ({xpre}, {xcur})")
+    if fpre == 0:
+        return xpre
+    if fcur == 0:
+        return xcur
+    if math.copysign(1.0, fpre) == math.copysign(1.0, fcur):
+        raise FieldevalError(f"brentq: f({xpre}) and f({xcur}) must have different signs")
+    for _ in range(maxiter):
+        if fpre != 0 and fcur != 0 and math.copysign(1.0, fpre) != math.copysign(1.0, fcur):
+            xblk, fblk = xpre, fpre
+            spre = scur = xcur - xpre
+        if abs(fblk) < abs(fcur):
+            xpre, xcur, xblk = xcur, xblk, xcur
+            fpre, fcur, fblk = fcur, fblk, fcur
+        delta = (xtol + rtol * abs(xcur)) / 2
+        sbis = (xblk - xcur) / 2
+        if fcur == 0 or abs(sbis) < delta:
+            return xcur
+        if abs(spre) > delta and abs(fcur) < abs(fpre):
+            if xpre == xblk:                       # interpolate
+                stry = -fcur * (xcur - xpre) / (fcur - fpre)
+            else:                                  # extrapolate
+                dpre = (fpre - fcur) / (xpre - xcur)
+                dblk = (fblk - fcur) / (xblk - xcur)
+                stry = -fcur * (fblk * dblk - fpre * dpre) / (dblk * dpre * (fblk - fpre))
+            if 2 * abs(stry) < min(abs(spre), 3 * abs(sbis) - delta):
+                spre, scur = scur, stry            # good short step
+            else:
+                spre = scur = sbis                 # bisect
+        else:
+            spre = scur = sbis
+        xpre, fpre = xcur, fcur
+        xcur += scur if abs(scur) > delta else (delta if sbis > 0 else -delta)
+        fcur = float(f(xcur))
+        if math.isnan(fcur):
+            raise FieldevalError(f"brentq: the function is NaN at {xcur}")
+    raise FieldevalError(f"brentq: no convergence in {maxiter} iterations")
 
 
 @lru_cache(maxsize=64)

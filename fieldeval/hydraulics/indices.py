@@ -147,6 +147,76 @@ def lowpass(x, fs_hz: float, cutoff_hz: float, order: int = 2, zero_phase: bool 
     return sosfilt(sos, x, zi=zi)[0]
 
 
+#: ``butter(order, cutoff, fs=rate, output="sos")`` and its ``sosfilt_zi`` (float.hex, flat) for
+#: the evaluation filter (``replay.EVAL_CUTOFF_HZ``, ``EVAL_ORDER``) at common pressure rates and
+#: at the 1 kHz re-simulation grid, so that a replay need not import scipy.signal (about a third
+#: of a second); tests/test_hydraulics_kernels.py checks them against scipy bit for bit.
+_KNOWN_SOS = {
+    (1, 10.0, 50.0): (("0x1.aee83c1138c1bp-2", "0x1.aee83c1138c1bp-2", "0x0.0p+0", "0x1.0000000000000p+0",
+                       "-0x1.445f0fbb1cf91p-3", "0x0.0p+0"), ("0x1.288be1f7639f1p-1", "0x0.0p+0")),
+    (1, 10.0, 100.0): (("0x1.f63ef5e7c4547p-3", "0x1.f63ef5e7c4547p-3", "0x0.0p+0", "0x1.0000000000000p+0",
+                        "-0x1.04e0850c1dd5cp-1", "0x0.0p+0"), ("0x1.827042860eeaep-1", "0x0.0p+0")),
+    (1, 10.0, 200.0): (("0x1.18053c4c4157ap-3", "0x1.18053c4c4157ap-3", "0x0.0p+0", "0x1.0000000000000p+0",
+                        "-0x1.73fd61d9df544p-1", "0x0.0p+0"), ("0x1.b9feb0ecefaa5p-1", "0x0.0p+0")),
+    (1, 10.0, 250.0): (("0x1.cb688a5eeac8fp-4", "0x1.cb688a5eeac8fp-4", "0x0.0p+0", "0x1.0000000000000p+0",
+                        "-0x1.8d25dd68454dcp-1", "0x0.0p+0"), ("0x1.c692eeb422a6dp-1", "0x0.0p+0")),
+    (1, 10.0, 500.0): (("0x1.e4e3e72412a05p-5", "0x1.e4e3e72412a05p-5", "0x0.0p+0", "0x1.0000000000000p+0",
+                        "-0x1.c363831b7dabep-1", "0x0.0p+0"), ("0x1.e1b1c18dbed54p-1", "0x0.0p+0")),
+    (1, 10.0, 1000.0): (("0x1.f3333013a6628p-6", "0x1.f3333013a6628p-6", "0x0.0p+0", "0x1.0000000000000p+0",
+                         "-0x1.e0ccccfec599dp-1", "0x0.0p+0"), ("0x1.f066667f62cc7p-1", "0x0.0p+0")),
+}
+
+
+def sos_and_zi(order: int, cutoff_hz: float, fs_hz: float) -> tuple[np.ndarray, np.ndarray]:
+    """Butterworth low-pass second-order sections (n, 6) and ``sosfilt_zi`` (n, 2), from
+    :data:`_KNOWN_SOS` where listed, else from scipy.signal."""
+    known = _KNOWN_SOS.get((int(order), float(cutoff_hz), float(fs_hz)))
+    if known is not None:
+        sos = np.array([float.fromhex(v) for v in known[0]]).reshape(-1, 6)
+        return sos, np.array([float.fromhex(v) for v in known[1]]).reshape(-1, 2)
+    from scipy.signal import sosfilt_zi
+
+    sos = _butter_sos(int(order), float(cutoff_hz), float(fs_hz))
+    return sos, sosfilt_zi(sos)
+
+
+def lowpass_segments(x, bounds, fs_hz: float, cutoff_hz: float, order: int = 2, padtype: str = "even") -> np.ndarray:
+    """``lowpass`` (zero-phase) of each segment ``x[bounds[k]:bounds[k + 1]]`` separately;
+    segments of fewer than 8 samples are copied unfiltered. With even padding, one pass of
+    ``kernels.filtfilt_segments`` over all segments (bit-identical to scipy's ``sosfiltfilt``;
+    compiled for long records where numba is installed); otherwise scipy per segment."""
+    from . import kernels
+
+    x = np.asarray(x, float)
+    b = np.asarray(bounds, np.int64)
+    if not (0 < cutoff_hz < fs_hz / 2):
+        raise FieldevalError(f"low-pass: cutoff {cutoff_hz} Hz must lie in (0, {fs_hz / 2:g}) Hz "
+                             f"(half the {fs_hz:g} Hz sample rate)")
+    if padtype != "even" or b.size < 2:
+        out = np.empty_like(x)
+        for a, e in zip(b[:-1].tolist(), b[1:].tolist()):
+            seg = x[a:e]
+            out[a:e] = lowpass(seg, fs_hz, cutoff_hz, order=order, padtype=padtype) if seg.size >= 8 else seg
+        return out
+    sos, zi = sos_and_zi(order, cutoff_hz, fs_hz)
+    starts, ends = np.ascontiguousarray(b[:-1]), np.ascontiguousarray(b[1:])
+    base = max(3 * (2 * len(sos) + 1), int(3 * fs_hz / (2 * math.pi * cutoff_hz)))
+    edges = np.maximum(np.minimum(base, ends - starts - 1), 0)
+    n_buf = int(np.max(ends - starts + 2 * edges))
+    jit = kernels.jit_for(kernels.filtfilt_segments, x.size)
+    if jit is not None:
+        out = np.empty_like(x)
+        jit(np.ascontiguousarray(sos.ravel()), np.ascontiguousarray(zi.ravel()), x, starts, ends, edges,
+            np.empty(n_buf), np.empty(2 * len(sos)), out)
+        return out
+    res = [0.0] * x.size
+    kernels.filtfilt_segments(sos.ravel().tolist(), zi.ravel().tolist(), x.tolist(), starts.tolist(), ends.tolist(),
+                              edges.tolist(), [0.0] * n_buf, [0.0] * (2 * len(sos)), res)
+    out = np.empty_like(x)
+    out[:] = res
+    return out
+
+
 def snr_db(raw, filtered, include_mean: bool = False) -> float:
     """SNR of a filtered measurement: 10 log10(power(filtered) / power(raw - filtered)).
 

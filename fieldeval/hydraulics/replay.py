@@ -23,7 +23,7 @@ from ..errors import FieldevalError
 from ..units import NS, PA_PER_PSI
 from .boom import BoomParams, open_count, valve_columns, valve_opening
 from .control import CONTROLLERS, make_controller
-from .indices import error_indices, lowpass, settle_time, snr_db, step_metrics
+from .indices import error_indices, lowpass_segments, settle_time, snr_db, step_metrics
 from .simulate import simulate
 
 #: Evaluation filter: zero-phase first-order Butterworth (its step response does not ring,
@@ -93,13 +93,9 @@ def valve_events(valves: pd.DataFrame | None) -> list[dict]:
 
 
 def _segment_filter(p: np.ndarray, bounds: list[int], fs: float, cutoff_hz: float, order: int) -> np.ndarray:
-    out = np.empty_like(p)
-    for a, b in zip(bounds[:-1], bounds[1:]):
-        seg = p[a:b]
-        # mirrored ends: a valve event's effect starts after the valve latency, so the pressure
-        # is flat at the segment ends, and mirroring does not amplify the end samples' noise
-        out[a:b] = lowpass(seg, fs, cutoff_hz, order=order, padtype="even") if seg.size >= 8 else seg
-    return out
+    # mirrored ends: a valve event's effect starts after the valve latency, so the pressure
+    # is flat at the segment ends, and mirroring does not amplify the end samples' noise
+    return lowpass_segments(p, bounds, fs, cutoff_hz, order=order, padtype="even")
 
 
 def evaluate_pressure(pressure: pd.DataFrame, valves: pd.DataFrame | None, p_ref_pa: float, *,

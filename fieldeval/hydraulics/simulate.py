@@ -1,7 +1,8 @@
 """Time-stepping simulation of the boom (``boom.py``), open loop or under a controller.
 
-One tight Python loop over scalar floats (the feedback makes the steps sequential); everything
-that does not depend on the state is prepared with numpy beforehand: the valve openings and
+One tight loop over scalar floats (the feedback makes the steps sequential), compiled with numba
+where it is installed, the same source run by Python otherwise, with bit-identical results
+(``kernels.py``); everything that does not depend on the state is prepared with numpy beforehand: the valve openings and
 their orifice sum, the commanded open count for the feed-forward, the sensor noise. Per step:
 
     pump    q += a_p (max(0, S(u) - beta P) - q)        exact first-order hold, a_p = 1 - e^(-dt/tau_p)
@@ -23,6 +24,7 @@ import numpy as np
 
 from ..errors import FieldevalError
 from ..units import LPM_PER_M3_S, NS
+from . import kernels
 from .boom import PUMP_TABLE_STEP_PWM, BoomParams, pump_free_flow_lpm, pump_table, pwm_for_flow
 from .control import CascadedController, ControllerConfig
 
@@ -30,7 +32,7 @@ from .control import CascadedController, ControllerConfig
 class _Loop(NamedTuple):
     """Per-run constants of the step loop (plant, sensor, filter, control period)."""
 
-    table: list[float]          # S(u) every PUMP_TABLE_STEP_PWM
+    table: np.ndarray           # S(u) every PUMP_TABLE_STEP_PWM
     beta: float                 # pump droop, l/min per Pa
     a_p: float                  # pump lag per step
     a_s: float                  # sensor lag per step
@@ -61,26 +63,26 @@ def simulate(open_frac: np.ndarray, params: BoomParams, dt_s: float = 0.001, *,
     a_open = _checked_openings(open_frac, params, dt_s, pwm, controller, initial)
     n = a_open.shape[0]
     k = np.asarray(params.nozzle_k_lpm_per_sqrt_pa, float)
-    k_eff = (a_open @ k).tolist()                     # orifice sum of the open nozzles, per step
+    k_eff = a_open @ k                                 # orifice sum of the open nozzles, per step
     rng = np.random.default_rng(seed)
     sig = params.sensor_noise_pa if noise else 0.0
-    noise_l = (rng.normal(0.0, 1.0, n) * sig).tolist() if sig > 0 else [0.0] * n
+    noise_a = rng.normal(0.0, 1.0, n) * sig if sig > 0 else np.zeros(n)
     phase = float(rng.uniform(0.0, 2 * math.pi))
     if controller is not None:
-        p, q, step, nn_l, pwm_l, m_ctrl = _closed_loop_start(controller, params, n_open, n, k_eff, dt_s, initial)
+        p, q, ctrl, nn, m_ctrl = _closed_loop_start(controller, params, n_open, n, k_eff, dt_s, initial)
         a_f = 1.0 - math.exp(-2 * math.pi * controller.filter_cutoff_hz * dt_s)
+        pwm_a = np.zeros(0)
     else:
-        p, q, pwm_l = _open_loop_start(pwm, params, n, k_eff, initial)
-        step, nn_l, m_ctrl, a_f = None, None, 1, 0.0
+        p, q, pwm_a = _open_loop_start(pwm, params, n, k_eff, initial)
+        ctrl, nn, m_ctrl, a_f = None, np.zeros(0, np.int64), 1, 0.0
     loop = _loop_constants(params, dt_s, a_f, m_ctrl, noise)
-    out_p, out_m, u_hold = _run(loop, k_eff, noise_l, p, q, phase, step, nn_l, pwm_l)
-    p_arr = np.asarray(out_p)
+    p_arr, out_m, u_hold = _run(loop, k_eff, noise_a, p, q, phase, ctrl, nn, pwm_a)
     dt_ns = int(round(dt_s * NS))
     return {
         "t_ns": int(t0_ns) + np.arange(n, dtype=np.int64) * dt_ns,
         "pressure_pa": p_arr,
-        "pressure_meas_pa": np.asarray(out_m),
-        "pwm": np.repeat(np.asarray(u_hold), m_ctrl)[:n],
+        "pressure_meas_pa": out_m,
+        "pwm": np.repeat(u_hold, m_ctrl)[:n],
         "flow_lpm": a_open * k[None, :] * np.sqrt(p_arr)[:, None],
     }
 
@@ -101,45 +103,44 @@ def _checked_openings(open_frac, params: BoomParams, dt_s: float, pwm, controlle
     return a_open
 
 
-def _closed_loop_start(controller: ControllerConfig, params: BoomParams, n_open, n: int, k_eff: list[float],
+def _closed_loop_start(controller: ControllerConfig, params: BoomParams, n_open, n: int, k_eff: np.ndarray,
                        dt_s: float, initial: str):
-    """(p, q, controller step, open counts, None, steps per control period) at step 0."""
+    """(p, q, the controller reset for step 0, open counts, steps per control period) at step 0."""
     ctrl = CascadedController(controller)              # validates the config
     # steps per control period; more than n is one control step, like exactly n
     m_ctrl = min(max(1, n), max(1, int(round(1.0 / (controller.rate_hz * dt_s)))))
     nn = np.zeros(n, np.int64) if n_open is None else np.asarray(n_open, np.int64)
     if nn.shape != (n,):
         raise FieldevalError(f"simulate: n_open must have {n} entries, got {nn.shape}")
-    nn_l = nn.tolist()
     p = q = 0.0
     if initial == "steady":
         p = float(controller.p_ref_pa)
-        q = k_eff[0] * math.sqrt(p)
-        ctrl.reset(p, pwm_for_flow(q, p, params), nn_l[0])
+        q = float(k_eff[0]) * math.sqrt(p) if n else 0.0
+        ctrl.reset(p, pwm_for_flow(q, p, params), int(nn[0]) if n else 0)
     else:
-        ctrl.reset(0.0, 0.0, nn_l[0])
+        ctrl.reset(0.0, 0.0, int(nn[0]) if n else 0)
         ctrl.integral = 0.0
         ctrl.u = controller.pwm_min
-    return p, q, ctrl.step, nn_l, None, m_ctrl
+    return p, q, ctrl, np.ascontiguousarray(nn), m_ctrl
 
 
-def _open_loop_start(pwm, params: BoomParams, n: int, k_eff: list[float], initial: str):
+def _open_loop_start(pwm, params: BoomParams, n: int, k_eff: np.ndarray, initial: str):
     """(p, q, PWM per step) at step 0 of an open-loop run (the PWM clipped to [0, pwm_max])."""
     pwm_arr = np.clip(np.asarray(pwm, float), 0.0, params.pwm_max)
     if pwm_arr.shape != (n,):
         raise FieldevalError(f"simulate: pwm must have {n} entries, got {pwm_arr.shape}")
-    pwm_l = pwm_arr.tolist()
     p = q = 0.0
-    if initial == "steady":
-        p = _open_loop_steady_pressure(pwm_l[0], k_eff[0], params)
-        q = k_eff[0] * math.sqrt(p)
-    return p, q, pwm_l
+    if initial == "steady" and n:
+        k0 = float(k_eff[0])
+        p = _open_loop_steady_pressure(float(pwm_arr[0]), k0, params)
+        q = k0 * math.sqrt(p)
+    return p, q, np.ascontiguousarray(pwm_arr)
 
 
 def _loop_constants(params: BoomParams, dt_s: float, a_f: float, m_ctrl: int, noise: bool) -> _Loop:
     h = dt_s / (params.compliance_m3_per_pa * LPM_PER_M3_S)
     return _Loop(
-        table=pump_table(params).tolist(),
+        table=pump_table(params),
         beta=params.pump_droop_lpm_per_pa,
         a_p=1.0 - math.exp(-dt_s / params.pump_tau_s) if params.pump_tau_s > 0 else 1.0,
         a_s=1.0 - math.exp(-dt_s / params.sensor_tau_s) if params.sensor_tau_s > 0 else 1.0,
@@ -154,56 +155,36 @@ def _loop_constants(params: BoomParams, dt_s: float, a_f: float, m_ctrl: int, no
     )
 
 
-def _run(c: _Loop, k_eff: list[float], noise_l: list[float], p: float, q: float, phase: float,
-         step, nn_l: list[int] | None, pwm_l: list[float] | None) -> tuple[list[float], list[float], list[float]]:
-    """The step loop (module doc). Every ``m_ctrl`` steps the pump duty is taken from the
-    controller (``step(f, N_n)``) or, in open loop (``step`` None), from ``pwm_l``.
-    Returns the true and the measured pressure per step and the duty per control period."""
-    table, beta, a_p, a_s, a_f, h, w_r, p_crack, g_rel, u_max, ripple_a, m_ctrl = c
-    inv_step = 1.0 / PUMP_TABLE_STEP_PWM
-    last = len(table) - 1
+def _run(c: _Loop, k_eff: np.ndarray, noise: np.ndarray, p: float, q: float, phase: float,
+         ctrl: CascadedController | None, nn: np.ndarray, pwm: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The step loop (module doc; ``kernels.boom_loop``, compiled where numba is installed).
+    Every ``m_ctrl`` steps the pump duty is taken from the controller ``ctrl`` (Eq 10/11) or,
+    in open loop (``ctrl`` None), from ``pwm``. Returns the true and the measured pressure per
+    step and the duty per control period."""
     n = len(k_eff)
-    out_p = [0.0] * n
-    out_m = [0.0] * n
-    u_hold: list[float] = []
-    sqrt, sin = math.sqrt, math.sin
-    y = f = p
-    s_u = 0.0
-    u_prev = math.nan
-    cnt = 0
-    for i, (kk, nz) in enumerate(zip(k_eff, noise_l)):
-        if cnt == 0:
-            cnt = m_ctrl
-            u = pwm_l[i] if step is None else step(f, nn_l[i])
-            u_hold.append(u)
-            if u != u_prev:                            # free-delivery flow S(u) from the table
-                x = (u if u < u_max else u_max) * inv_step
-                if x < 0.0:
-                    x = 0.0
-                j = int(x)
-                s_u = table[j] + (x - j) * (table[j + 1] - table[j]) if j < last else table[last]
-                u_prev = u
-        cnt -= 1
-        # pump lag (exact for a held input), boom by backward Euler in sqrt(P):
-        # p' = p + h (q - K sqrt(p')) -> sqrt(p') is the root of r^2 + h K r - (p + h q)
-        qs = s_u - beta * p
-        q += a_p * ((qs if qs > 0.0 else 0.0) - q)
-        b = h * kk
-        cc = p + h * q
-        if cc > 0.0:
-            r = 0.5 * (sqrt(b * b + 4.0 * cc) - b)
-            p = r * r
-        else:
-            p = 0.0
-        if p > p_crack:                                # relief valve above its crack pressure (implicit)
-            p = (p + g_rel * p_crack) / (1.0 + g_rel)
-        y += a_s * (p - y)                             # sensor lag, noise, pump pulsation
-        phase += w_r * q
-        meas = y + nz + ripple_a * sin(phase)
-        f += a_f * (meas - f)                          # the controller's low-pass filter
-        out_p[i] = p
-        out_m[i] = meas
-    return out_p, out_m, u_hold
+    closed = ctrl is not None
+    if closed:
+        ff = np.asarray(ctrl.ff if ctrl.ff is not None else (), float)
+        gains = (ctrl.kp, ctrl.kd, ctrl._inv_ts, ctrl._ki_ts, ctrl._bc, ctrl._lo, ctrl._hi, ctrl._pref,
+                 ctrl._aw, ctrl._e_lim, float(ctrl.integral),
+                 0.0 if ctrl.p_prev is None else float(ctrl.p_prev), ctrl.p_prev is not None)
+    else:
+        ff = np.zeros(0)
+        gains = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0, -1.0, 0.0, 0.0, False)
+    n_hold = -(-n // c.m_ctrl)
+    consts = (c.beta, c.a_p, c.a_s, c.a_f, c.h, c.w_r, c.p_crack, c.g_rel, c.u_max, c.ripple_pa, c.m_ctrl,
+              1.0 / PUMP_TABLE_STEP_PWM)
+    jit = kernels.jit_for(kernels.boom_loop, n)
+    if jit is not None:
+        out_p, out_m, u_hold = np.empty(n), np.empty(n), np.empty(n_hold)
+        jit(np.asarray(c.table, float), *consts, k_eff, noise, p, q, phase, closed, pwm, nn, ff, *gains,
+            out_p, out_m, u_hold)
+        return out_p, out_m, u_hold
+    lists = [[0.0] * n, [0.0] * n, [0.0] * n_hold]
+    table = np.asarray(c.table, float).tolist()         # Python floats: CPython's fast path
+    kernels.boom_loop(table, *consts, k_eff.tolist(), noise.tolist(), p, q, phase, closed,
+                      pwm.tolist(), nn.tolist(), ff.tolist(), *gains, *lists)
+    return tuple(np.asarray(v, float) for v in lists)
 
 
 def _open_loop_steady_pressure(u: float, k_open: float, params: BoomParams) -> float:

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import argparse
 
-from ..io import dumps_json
-from .inspect import format_inspection, inspect_log
-
 
 def _cmd_inspect(args: argparse.Namespace) -> int:
+    from ..io import dumps_json
+    from .inspect import format_inspection, inspect_log
+
     d = inspect_log(args.log, pipeline=args.pipeline)
     print(dumps_json(d) if args.json else format_inspection(d), end="")
     return 0

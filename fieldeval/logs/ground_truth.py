@@ -18,7 +18,8 @@ import pandas as pd
 from ..errors import FieldevalError
 from ..inputs import read_input_text
 from ..resources import schemas_dir
-from .fields import each_message, typed_table, where_in_log
+from .cdr import cdr_string
+from .fields import each_message, topic_payloads, typed_table, where_in_log
 from .reader import Log
 from .roles import DEFAULT_TOPICS, checked_topic
 
@@ -114,10 +115,53 @@ def parse_gt(text: str, role: str, where: str) -> dict:
     return validate_gt(obj, role, where)
 
 
+def _gt_texts(log: Log, topic: str, payloads: tuple[list[int], list]) -> list[tuple[int, str]] | None:
+    """(log time, text) of every String message of ``topic``, parsed straight from plain CDR
+    (:func:`cdr.cdr_string`); None where a message is not plain CDR, or where the log's decoder
+    reads the first message differently (a String schema that is not the standard one)."""
+    times, raw = payloads
+    if not raw or log.topics()[topic].serialization != "cdr":
+        return None
+    texts = [cdr_string(p) for p in raw]
+    if None in texts:
+        return None
+    try:
+        if getattr(log.decode(topic, raw[0], times[0]), "data", None) != texts[0]:
+            return None
+    except FieldevalError:
+        return None
+    return list(zip(times, texts))
+
+
 def _gt_objects(log: Log, topic: str | None, role: str) -> list[tuple[int, dict]]:
+    """The parsed, validated objects of a ground-truth topic, in log order. Plain-CDR texts
+    are parsed as one JSON array (one parser call); where that fails, or does not give one
+    object per message, message by message, so that an error names its message."""
     topic = checked_topic(log, topic, role)
+    payloads = topic_payloads(log, topic)
+    texts = _gt_texts(log, topic, payloads)
     out: list[tuple[int, dict]] = []
-    each_message(log, topic, lambda t, msg: out.append((t, parse_gt(msg.data, role, where_in_log(log, topic, t)))))
+    if texts is None:
+        each_message(log, topic, lambda t, msg: out.append((t, parse_gt(msg.data, role, where_in_log(log, topic, t)))),
+                     payloads)
+        return out
+    objs = None
+    if len(texts) > 1:
+        try:
+            objs = _loads("[" + ",".join(text for _, text in texts) + "]")
+        except json.JSONDecodeError:
+            objs = None
+        if objs is not None and (len(objs) != len(texts) or not all(isinstance(o, dict) for o in objs)):
+            objs = None
+    for k, (t, text) in enumerate(texts):
+        where = where_in_log(log, topic, t)
+        try:
+            out.append((t, parse_gt(text, role, where) if objs is None else validate_gt(objs[k], role, where)))
+        except FieldevalError:
+            raise
+        except (AttributeError, TypeError, ValueError, IndexError, KeyError, OverflowError) as exc:
+            raise FieldevalError(f"{where}: unusable {log.topics()[topic].msgtype} message "
+                                 f"({type(exc).__name__}: {exc})") from None
     return out
 
 

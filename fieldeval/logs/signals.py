@@ -2,7 +2,7 @@
 their signal checks: ``pandas.DataFrame`` in log order with strictly increasing sample times
 (``header.stamp`` when the type has a header, else the log time).
 
-Signal checks (DESIGN.md, "Trust at the edges"): the readers drop samples that cannot be a
+Signal checks (docs/architecture.md, "Trust at the edges"): the readers drop samples that cannot be a
 measurement and count them per topic and reason in an optional ``checks`` dict
 (``{topic: {reason: count}}``): a non-finite or implausible value (``non_finite``,
 ``out_of_range``), a stamp far outside the log's span (``stamp_outside_log``: more than
@@ -25,7 +25,8 @@ import numpy as np
 import pandas as pd
 
 from ..errors import FieldevalError
-from .fields import as_array, each_message, first_field, stamp_ns, typed_table, where_in_log
+from . import cdr
+from .fields import as_array, each_message, first_field, read_ahead, stamp_ns, topic_payloads, typed_table, where_in_log
 from .reader import Log, iso_ns
 from .roles import checked_topic
 
@@ -151,6 +152,56 @@ def _kept(log: Log, topic: str, what: str, t_ns: np.ndarray, log_time_ns: np.nda
     return keep
 
 
+def _same_value(a, b) -> bool:
+    a, b = float(a), float(b)
+    return a == b or (a != a and b != b)
+
+
+def _agrees(msg, out: dict[str, np.ndarray], structure: dict[str, Any], k: int) -> bool:
+    """Whether the log's own decoder read message ``k`` as the batch did (same stamp, values,
+    strings and sequence lengths): the log's schema is the standard layout."""
+    for name, col in out.items():
+        if name == "stamp_ns":
+            ok = stamp_ns(msg.header) == int(col[k])
+        else:
+            v = msg
+            for part in name.split("."):
+                v = getattr(v, part)
+            if col.ndim == 1:
+                ok = _same_value(v, col[k])
+            elif col.dtype == np.uint8:
+                ok = [bool(x) for x in v] == (col[k] != 0).tolist()
+            else:
+                ok = len(v) == col.shape[1] and all(_same_value(x, y) for x, y in zip(v, col[k].tolist()))
+        if not ok:
+            return False
+    for name, want in structure.items():
+        got = msg.header.frame_id if name == "frame_id" else getattr(msg, name)
+        if (list(got) if isinstance(want, list) else got) != want:
+            return False
+    return True
+
+
+def _batch(log: Log, topic: str, spec, payloads: tuple[list[int], list]) -> tuple[dict, dict] | None:
+    """The messages of ``topic`` decoded in one batch (:func:`cdr.decode_fixed`), or None
+    where that does not apply (the caller decodes message by message): not plain CDR, layouts
+    that differ between messages, or a log schema under which the log's own decoder reads the
+    first or the last message differently."""
+    times, raw = payloads
+    if not raw or log.topics()[topic].serialization != "cdr":
+        return None
+    got = cdr.decode_fixed(raw, spec)
+    if got is None:
+        return None
+    for k in sorted({0, len(raw) - 1}):
+        try:
+            if not _agrees(log.decode(topic, raw[k], times[k]), *got, k):
+                return None
+        except Exception:
+            return None
+    return got
+
+
 def _intrinsics_problem(info: dict[str, Any]) -> str | None:
     """What is wrong with CameraInfo intrinsics, or None: fx, fy > 0, cx, cy and the
     distortion coefficients finite, width and height > 0."""
@@ -173,7 +224,10 @@ def read_camera_info(log: Log, topic: str | None = None) -> dict[str, Any]:
     distortion_model, distortion_coeffs, frame_id, stamp_ns. Intrinsics that cannot be a
     camera (fx <= 0, a NaN, an empty image) are a FieldevalError naming topic and time."""
     topic = checked_topic(log, topic, "camera_info")
-    for _, t, msg in log.messages([topic]):
+    ahead = read_ahead(log, topic)                     # already read with the other signals, or
+    first = ((t, log.decode(topic, p, t)) for t, p in zip(*ahead)) if ahead else \
+        ((t, msg) for _, t, msg in log.messages([topic]))      # read up to the first message only
+    for t, msg in first:
         try:
             k = np.asarray(first_field(msg, "k", "K"), dtype=np.float64)
             d = np.asarray(first_field(msg, "d", "D"), dtype=np.float64)
@@ -203,6 +257,14 @@ def read_wheels(log: Log, topic: str | None = None,
     if len(joints) != 2:
         raise FieldevalError(f"wheel joints must be [left, right], got {list(joints)}")
     left, right = joints
+    payloads = topic_payloads(log, topic)
+    got = _batch(log, topic, cdr.JOINT_STATE, payloads)
+    names = got[1]["name"] if got else []
+    if got and left in names and right in names and got[0]["position"].shape[1] == len(names):
+        pos = got[0]["position"]
+        t, lt = got[0]["stamp_ns"], np.asarray(payloads[0], np.int64)
+        lv, rv = pos[:, names.index(left)].copy(), pos[:, names.index(right)].copy()
+        return _wheels_table(log, topic, t, lt, lv, rv, checks)
     ts, lts, ls, rs = array("q"), array("q"), array("d"), array("d")
     cache: list = [None, 0, 0]          # joint names of the last message, left, right index
 
@@ -223,8 +285,12 @@ def read_wheels(log: Log, topic: str | None = None,
         ls.append(float(pos[cache[1]]))
         rs.append(float(pos[cache[2]]))
 
-    each_message(log, topic, row)
+    each_message(log, topic, row, payloads)
     t, lt, lv, rv = as_array(ts, np.int64), as_array(lts, np.int64), as_array(ls, np.float64), as_array(rs, np.float64)
+    return _wheels_table(log, topic, t, lt, lv, rv, checks)
+
+
+def _wheels_table(log: Log, topic: str, t, lt, lv, rv, checks: SignalChecks | None) -> pd.DataFrame:
     keep = _kept(log, topic, "wheel", t, lt, [("non_finite", ~(np.isfinite(lv) & np.isfinite(rv)))],
                  checks, min_keep=2)
     return typed_table({"t_ns": (t[keep], np.int64), "left_rad": (lv[keep], np.float64),
@@ -235,15 +301,20 @@ def read_pressure(log: Log, topic: str | None = None, checks: SignalChecks | Non
     """Boom pressure: t_ns (header stamp), pressure_pa. Samples that are not finite, outside
     :data:`PRESSURE_RANGE_PA` or with an unusable stamp are dropped (module doc)."""
     topic = checked_topic(log, topic, "pressure")
-    ts, lts, ps = array("q"), array("q"), array("d")
+    payloads = topic_payloads(log, topic)
+    got = _batch(log, topic, cdr.FLUID_PRESSURE, payloads)
+    if got:
+        t, lt, p = got[0]["stamp_ns"], np.asarray(payloads[0], np.int64), got[0]["fluid_pressure"]
+    else:
+        ts, lts, ps = array("q"), array("q"), array("d")
 
-    def row(t, msg):
-        ps.append(float(msg.fluid_pressure))
-        ts.append(stamp_ns(msg.header))
-        lts.append(t)
+        def row(t, msg):
+            ps.append(float(msg.fluid_pressure))
+            ts.append(stamp_ns(msg.header))
+            lts.append(t)
 
-    each_message(log, topic, row)
-    t, lt, p = as_array(ts, np.int64), as_array(lts, np.int64), as_array(ps, np.float64)
+        each_message(log, topic, row, payloads)
+        t, lt, p = as_array(ts, np.int64), as_array(lts, np.int64), as_array(ps, np.float64)
     lo, hi = PRESSURE_RANGE_PA
     with np.errstate(invalid="ignore"):
         keep = _kept(log, topic, "pressure", t, lt,
@@ -256,14 +327,20 @@ def read_pump(log: Log, topic: str | None = None, checks: SignalChecks | None = 
     Values that are not finite or outside :data:`PWM_RANGE`, and repeated log times, are
     dropped (module doc)."""
     topic = checked_topic(log, topic, "pump")
-    ts, vs = array("q"), array("d")
+    payloads = topic_payloads(log, topic)
+    spec = cdr.FLOAT64 if log.topics()[topic].msgtype == "std_msgs/msg/Float64" else cdr.FLOAT32
+    got = _batch(log, topic, spec, payloads)
+    if got:
+        t, v = np.asarray(payloads[0], np.int64), got[0]["data"].astype(np.float64)
+    else:
+        ts, vs = array("q"), array("d")
 
-    def row(t, msg):
-        vs.append(float(msg.data))
-        ts.append(t)
+        def row(t, msg):
+            vs.append(float(msg.data))
+            ts.append(t)
 
-    each_message(log, topic, row)
-    t, v = as_array(ts, np.int64), as_array(vs, np.float64)
+        each_message(log, topic, row, payloads)
+        t, v = as_array(ts, np.int64), as_array(vs, np.float64)
     lo, hi = PWM_RANGE
     with np.errstate(invalid="ignore"):
         keep = _kept(log, topic, "pump", t, t,
@@ -278,6 +355,11 @@ def read_valves(log: Log, topic: str | None = None, checks: SignalChecks | None 
     pipeline's nozzle count): else a FieldevalError. Commands with an unusable stamp are
     dropped (module doc)."""
     topic = checked_topic(log, topic, "valves")
+    payloads = topic_payloads(log, topic)
+    got = _batch(log, topic, cdr.VALVE_COMMAND, payloads)
+    if got and (n_nozzles is None or got[0]["open"].shape[1] == n_nozzles):
+        t, lt = got[0]["stamp_ns"], np.asarray(payloads[0], np.int64)
+        return _valves_table(log, topic, t, lt, got[0]["open"] != 0, checks)
     ts, lts, rows = array("q"), array("q"), []
 
     def row(t, msg):
@@ -292,11 +374,16 @@ def read_valves(log: Log, topic: str | None = None, checks: SignalChecks | None 
         lts.append(t)
         rows.append(states)
 
-    each_message(log, topic, row)
+    each_message(log, topic, row, payloads)
     n_states = len(rows[0]) if rows else (n_nozzles or 0)
     t, lt = as_array(ts, np.int64), as_array(lts, np.int64)
+    return _valves_table(log, topic, t, lt, np.asarray(rows, dtype=bool).reshape(len(rows), n_states), checks)
+
+
+def _valves_table(log: Log, topic: str, t, lt, states: np.ndarray, checks: SignalChecks | None) -> pd.DataFrame:
     keep = _kept(log, topic, "valve command", t, lt, [], checks)
-    opened = np.asarray(rows, dtype=bool).reshape(len(rows), n_states)[keep]
+    opened = states[keep]
+    n_states = states.shape[1]
     cols = {"t_ns": (t[keep], np.int64), "log_time_ns": (lt[keep], np.int64)}
     cols.update({f"open_{i}": (opened[:, i], bool) for i in range(n_states)})
     return typed_table(cols)
@@ -306,20 +393,26 @@ def read_gt_pose(log: Log, topic: str | None = None, checks: SignalChecks | None
     """True boom pose: t_ns (header stamp), x_m (lateral offset), y_m (= b(t)), z_m (nozzle
     height). Samples with a non-finite coordinate or an unusable stamp are dropped."""
     topic = checked_topic(log, topic, "gt_pose")
-    ts, lts, xs, ys, zs = array("q"), array("q"), array("d"), array("d"), array("d")
+    payloads = topic_payloads(log, topic)
+    got = _batch(log, topic, cdr.POSE_STAMPED, payloads)
+    if got:
+        t, lt = got[0]["stamp_ns"], np.asarray(payloads[0], np.int64)
+        x, y, z = (got[0][f"pose.position.{c}"] for c in "xyz")
+    else:
+        ts, lts, xs, ys, zs = array("q"), array("q"), array("d"), array("d"), array("d")
 
-    def row(t, msg):
-        p = msg.pose.position
-        x, y, z = float(p.x), float(p.y), float(p.z)
-        ts.append(stamp_ns(msg.header))
-        lts.append(t)
-        xs.append(x)
-        ys.append(y)
-        zs.append(z)
+        def row(t, msg):
+            p = msg.pose.position
+            x, y, z = float(p.x), float(p.y), float(p.z)
+            ts.append(stamp_ns(msg.header))
+            lts.append(t)
+            xs.append(x)
+            ys.append(y)
+            zs.append(z)
 
-    each_message(log, topic, row)
-    t, lt = as_array(ts, np.int64), as_array(lts, np.int64)
-    x, y, z = as_array(xs, np.float64), as_array(ys, np.float64), as_array(zs, np.float64)
+        each_message(log, topic, row, payloads)
+        t, lt = as_array(ts, np.int64), as_array(lts, np.int64)
+        x, y, z = as_array(xs, np.float64), as_array(ys, np.float64), as_array(zs, np.float64)
     keep = _kept(log, topic, "pose", t, lt,
                  [("non_finite", ~(np.isfinite(x) & np.isfinite(y) & np.isfinite(z)))], checks)
     return typed_table({"t_ns": (t[keep], np.int64), "x_m": (x[keep], np.float64), "y_m": (y[keep], np.float64),

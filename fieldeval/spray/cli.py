@@ -11,20 +11,17 @@ import math
 from dataclasses import replace
 
 from ..errors import FieldevalError
-from .droplets import PATTERNS, SourceParams, bernoulli_speed_m_s, load_stain_image, stain_droplets
-from .dynamics import DRAG_LAWS
-from .flight import FlightParams
-from .hits import CRITERIA
-from .metrics import DEFAULT_POINTS_PER_AREA
-from .canopy import PAPER_SPACING_M, load_point_cloud, place_on_ground, prepare_cloud
-from .sweep import (
-    PAPER_DROPLET_COUNTS,
-    PAPER_HEIGHTS_M,
-    PAPER_REPEATS,
-    run_sweep,
-    sweep_parameters,
-    write_sweep_outputs,
-)
+
+# Choices and defaults of the options, here so that building the parser (``fieldeval --help``)
+# imports no numpy or scipy; tests/test_startup.py checks them against the modules that own them.
+PATTERNS = ("flat_fan", "full_cone", "hollow_cone", "stain")          # droplets.PATTERNS
+DRAG_LAWS = ("stokes", "schiller_naumann", "none")                      # dynamics.DRAG_LAWS
+CRITERIA = ("capsule", "ellipsoid")                                     # hits.CRITERIA
+DEFAULT_POINTS_PER_AREA = 100                                           # metrics.DEFAULT_POINTS_PER_AREA
+PAPER_SPACING_M = 0.002                                                 # canopy.PAPER_SPACING_M
+PAPER_HEIGHTS_M = (0.1, 0.2, 0.3, 0.4, 0.5)                             # sweep.PAPER_HEIGHTS_M
+PAPER_DROPLET_COUNTS = (5, 10, 20, 30, 50, 80, 100)                     # sweep.PAPER_DROPLET_COUNTS
+PAPER_REPEATS = 10                                                      # sweep.PAPER_REPEATS
 
 
 def _floats(text: str) -> list[float]:
@@ -128,6 +125,10 @@ def add_subcommands(subparsers) -> None:
 
 def cmd_simulate(args: argparse.Namespace) -> int:
     from ..io import write_json
+    from .canopy import load_point_cloud, place_on_ground, prepare_cloud
+    from .droplets import SourceParams, bernoulli_speed_m_s, load_stain_image, stain_droplets
+    from .flight import FlightParams
+    from .sweep import run_sweep, sweep_parameters, write_sweep_outputs
 
     if len(args.wind) != 3:
         raise FieldevalError(f"--wind needs three components X,Y,Z in m/s, got {args.wind}")
