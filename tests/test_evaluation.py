@@ -501,3 +501,14 @@ def test_agreement_input_errors():
         command_agreement(intervals([(0, 10, 5)]), intervals([(0, 0, 10)]))
     with pytest.raises(FieldevalError, match="replayed.*t_close_ns"):
         command_agreement(intervals([(0, 0, 10)]), intervals([(0, 0, 10)]).drop(columns="t_close_ns"))
+
+
+def test_stored_normal_quantiles_equal_scipy():
+    from scipy.special import ndtri
+
+    from fieldeval.evaluation.stats import Z_OF_CONFIDENCE, wilson_interval
+
+    for c, z in Z_OF_CONFIDENCE.items():
+        assert z == float(ndtri(0.5 + c / 2.0))
+    assert wilson_interval(7, 9, 0.97) != wilson_interval(7, 9, 0.95)   # other confidences go to scipy
+

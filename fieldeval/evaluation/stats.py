@@ -12,10 +12,14 @@ import math
 
 import numpy as np
 import pandas as pd
-from scipy.special import ndtri
 
 from ..errors import FieldevalError
 from .deviation import require_columns
+
+#: z = ndtri(0.5 + c / 2) (scipy.special) for the confidences the metrics use, so a replay
+#: does not import scipy.special (0.5 s); tests/test_evaluation.py checks them against scipy.
+Z_OF_CONFIDENCE = {0.8: float.fromhex("0x1.4813c36e26d32p+0"), 0.9: float.fromhex("0x1.a515209676abbp+0"),
+                   0.95: float.fromhex("0x1.f5c0331eeff84p+0"), 0.99: float.fromhex("0x1.49b4c64d69160p+1")}
 
 #: Elements drawn per bootstrap block (bounds memory: the block is [rows, n] int64).
 _BOOT_BLOCK_ELEMENTS = 1 << 20
@@ -120,7 +124,11 @@ def wilson_interval(k: int, n: int, confidence: float = 0.95) -> tuple[float, fl
         raise FieldevalError(f"wilson_interval: confidence must be in (0, 1), got {confidence}")
     if n == 0:
         return (math.nan, math.nan)
-    z = float(ndtri(0.5 + confidence / 2.0))
+    z = Z_OF_CONFIDENCE.get(confidence)
+    if z is None:
+        from scipy.special import ndtri
+
+        z = float(ndtri(0.5 + confidence / 2.0))
     p = k / n
     z2n = z * z / n
     centre = (p + z2n / 2.0) / (1.0 + z2n)

@@ -6,12 +6,29 @@
         for frame in images.iter_frames(log, topic): ...
 """
 
-from . import ground_truth, images, roles, signals
-from .ground_truth import read_gt_boxes, read_gt_plants, read_gt_sidecar, read_gt_stains
-from .images import Frame, iter_frames
-from .reader import FORMATS, Log, LogDamageWarning, TopicInfo, detect_format, iso_ns, open_log
-from .roles import DEFAULT_TOPICS, require, resolve_roles, topic_stats
-from .signals import read_camera_info, read_gt_pose, read_pressure, read_pump, read_valves, read_wheels
+import importlib
+
+#: Public name -> the submodule that defines it; imported on first use (PEP 562), so that
+#: ``import fieldeval.logs`` (every command's start-up) loads neither numpy nor pandas.
+_HOME = {
+    **dict.fromkeys(["read_gt_boxes", "read_gt_plants", "read_gt_sidecar", "read_gt_stains"], "ground_truth"),
+    **dict.fromkeys(["Frame", "iter_frames"], "images"),
+    **dict.fromkeys(["FORMATS", "Log", "LogDamageWarning", "TopicInfo", "detect_format", "iso_ns", "open_log"],
+                    "reader"),
+    **dict.fromkeys(["DEFAULT_TOPICS", "require", "resolve_roles", "topic_stats"], "roles"),
+    **dict.fromkeys(["read_camera_info", "read_gt_pose", "read_pressure", "read_pump", "read_valves", "read_wheels"],
+                    "signals"),
+}
+_SUBMODULES = ("ground_truth", "images", "roles", "signals")
+
+
+def __getattr__(name: str):
+    if name in _SUBMODULES:
+        return importlib.import_module(f"{__name__}.{name}")
+    if name in _HOME:
+        return getattr(importlib.import_module(f"{__name__}.{_HOME[name]}"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 
 __all__ = [
     "DEFAULT_TOPICS", "FORMATS", "Frame", "Log", "LogDamageWarning", "TopicInfo", "detect_format",

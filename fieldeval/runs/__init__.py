@@ -8,6 +8,6 @@ sweeps over pipeline keys, and reports over a user's own runs.
 - :mod:`fieldeval.runs.cli`: the sub-commands ``runs``, ``compare``, ``sweep``, ``report``.
 """
 
-from .registry import record_run, record_runs
-
-__all__ = ["record_run", "record_runs"]
+#: Resamples of the bootstrap interval of ``fieldeval compare`` (here, so that building the
+#: command line imports nothing heavy).
+BOOTSTRAP_SAMPLES = 2000

@@ -160,7 +160,7 @@ def add_subcommands(sub) -> None:
 
 
 def _add_compare(sub, reg_help: str) -> None:
-    from .compare import BOOTSTRAP_SAMPLES
+    from . import BOOTSTRAP_SAMPLES
 
     p = sub.add_parser("compare", help="compare two runs: each metric, B - A, bootstrap CI; gate with --fail-if",
                        description="Print each numeric metric of runs A and B, the difference B - A and, for the "

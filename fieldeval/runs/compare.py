@@ -28,9 +28,9 @@ from typing import Any
 import numpy as np
 
 from ..errors import FieldevalError
+from . import BOOTSTRAP_SAMPLES
 from .registry import find_run, flatten_metrics
 
-BOOTSTRAP_SAMPLES = 2000
 CONFIDENCE = 0.95
 DEVIATION_TABLE = "evaluate.plant_deviations"
 #: statistic name -> function of a (resamples x values) array, row-wise (Zhou 2021 Table 1)

@@ -11,7 +11,7 @@ of the observations up to and including it, so the replay stays causal.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 import pandas as pd
@@ -65,27 +65,44 @@ def associate(gd: pd.DataFrame, match_distance_m: float, min_overlap: float = 0.
     return track
 
 
-def _plant_record(obs: pd.DataFrame, trigger_line_px: float) -> dict:
-    full = obs[~obs["truncated"]]
-    use = full if len(full) else obs
-    crossed = use[use["y_max_px"] >= trigger_line_px]
-    trig = crossed.iloc[0] if len(crossed) else use.iloc[-1]
-    upto = use[use["frame_index"] <= trig["frame_index"]]
+_RECORD_COLUMNS = ("frame_index", "truncated", "y_max_px", "stamp_ns", "speed_m_s", "x_min_m", "x_max_m",
+                   "s_near_m", "s_far_m")
+
+
+def _plant_record(obs: Mapping[str, Sequence], trigger_line_px: float) -> dict:
+    """One plant from its observations in frame order: the decision observation (the first
+    untruncated one whose near edge crossed the reference line, else the last), the causal
+    extent (median over the observations up to it) and the extent over all of them."""
+    o = {c: np.asarray(obs[c]) for c in _RECORD_COLUMNS}
+    full = ~o["truncated"].astype(bool)
+    use = full if full.any() else np.ones(len(full), bool)
+    u = {c: v[use] for c, v in o.items()}
+    crossed = np.flatnonzero(u["y_max_px"] >= trigger_line_px)
+    k = int(crossed[0]) if len(crossed) else len(u["frame_index"]) - 1
+    upto = u["frame_index"] <= u["frame_index"][k]
     return {
-        "n_observations": len(obs),
-        "n_untruncated": len(full),
-        "first_frame": int(obs["frame_index"].min()),
-        "last_frame": int(obs["frame_index"].max()),
-        "trigger_frame": int(trig["frame_index"]),
-        "trigger_stamp_ns": int(trig["stamp_ns"]),
-        "trigger_speed_m_s": float(trig["speed_m_s"]),
-        "x_min_m": float(upto["x_min_m"].median()),
-        "x_max_m": float(upto["x_max_m"].median()),
-        "s_near_m": float(upto["s_near_m"].median()),
-        "s_far_m": float(upto["s_far_m"].median()),
-        "s_near_all_m": float(use["s_near_m"].median()),
-        "s_far_all_m": float(use["s_far_m"].median()),
+        "n_observations": len(full),
+        "n_untruncated": int(full.sum()),
+        "first_frame": int(o["frame_index"].min()),
+        "last_frame": int(o["frame_index"].max()),
+        "trigger_frame": int(u["frame_index"][k]),
+        "trigger_stamp_ns": int(u["stamp_ns"][k]),
+        "trigger_speed_m_s": float(u["speed_m_s"][k]),
+        **{c: float(np.median(u[c][upto])) for c in ("x_min_m", "x_max_m", "s_near_m", "s_far_m")},
+        "s_near_all_m": float(np.median(u["s_near_m"])),
+        "s_far_all_m": float(np.median(u["s_far_m"])),
     }
+
+
+def _plant_records(gd: pd.DataFrame, track: np.ndarray, trigger_line_px: float, min_observations: int) -> list[dict]:
+    """:func:`_plant_record` of every track with at least ``min_observations``, in track order."""
+    order = np.lexsort((gd["frame_index"].to_numpy(), track))
+    tracks = track[order]
+    starts = np.flatnonzero(np.r_[True, tracks[1:] != tracks[:-1]])
+    ends = np.r_[starts[1:], len(order)]
+    cols = {c: gd[c].to_numpy()[order] for c in _RECORD_COLUMNS}
+    return [_plant_record({c: v[a:b] for c, v in cols.items()}, trigger_line_px)
+            for a, b in zip(starts, ends) if b - a >= min_observations]
 
 
 #: What the stage returns (checked by the runner: fieldeval.stages.graph.Table).
@@ -112,12 +129,7 @@ def register(localize: dict, cfg: Pipeline) -> dict:
         return {"plants": pd.DataFrame(columns=cols), "track_of_detection": pd.DataFrame(columns=["det_id", "track"])}
     track = associate(gd, params.match_distance_m)
     trigger_line_px = cfg.schedule.trigger_line_frac * localize["camera"]["height_px"]
-    records = []
-    for _, obs in gd.assign(track=track).groupby("track", sort=True):
-        if len(obs) < params.min_observations:
-            continue
-        records.append(_plant_record(obs.sort_values("frame_index"), trigger_line_px))
-    plants = pd.DataFrame(records)
+    plants = pd.DataFrame(_plant_records(gd, np.asarray(track), trigger_line_px, params.min_observations))
     if len(plants):
         plants = plants.sort_values(["first_frame", "s_near_m"]).reset_index(drop=True)
         plants.insert(0, "plant_key", np.arange(len(plants), dtype=np.int64))
