@@ -61,7 +61,7 @@ def main() -> None:
     print(f"segment_hits: {n} segments near the plant: {sec:.3f} s")
 
     sec = best_of(
-        lambda: sweep.run_sweep(sweep.PAPER_HEIGHTS_M, sweep.PAPER_DROPLET_COUNTS, sweep.PAPER_REPEATS), 1
+        lambda: sweep.run(sweep.SweepSpec()), 1
     )
     print(f"paper sweep (5 heights x 7 droplet counts x 10 repeats, 221,250 droplets): {sec:.2f} s")
 

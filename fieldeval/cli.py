@@ -1,7 +1,7 @@
 """The ``fieldeval`` command: parses arguments, calls library functions, prints.
 
-Each domain package may add sub-commands through a module ``fieldeval.<pkg>.cli`` that
-defines ``add_subcommands(subparsers)``; every sub-command sets ``func(args) -> int`` and
+The sub-commands live in :mod:`fieldeval.commands`, one module per area, each defining
+``add_subcommands(subparsers)``; every sub-command sets ``func(args) -> int`` and
 may give an ``epilog`` starting ``example:`` (printed verbatim under its ``--help``).
 Errors that users can cause are ``FieldevalError`` (and ``OSError``) and print as one line,
 ``fieldeval <command>: error: ...`` (exit 2); anything else is a bug and prints as one line
@@ -22,13 +22,13 @@ from .errors import FieldevalError, one_line_warnings
 
 #: Modules that contribute sub-commands, in the order their commands are listed.
 SUBCOMMAND_MODULES = [
-    "fieldeval.commands",
-    "fieldeval.logs.cli",
-    "fieldeval.sim.cli",
-    "fieldeval.hydraulics.cli",
-    "fieldeval.spray.cli",
-    "fieldeval.detection.cli",
-    "fieldeval.runs.cli",
+    "fieldeval.commands.run",
+    "fieldeval.commands.logs",
+    "fieldeval.commands.sim",
+    "fieldeval.commands.hydraulics",
+    "fieldeval.commands.spray",
+    "fieldeval.commands.detection",
+    "fieldeval.commands.runs",
 ]
 
 DEBUG_HELP = "show the full traceback of an error, and warnings with their source line"

@@ -123,8 +123,8 @@ def test_format_inspection_text(gap_log):
 
 
 def _main(monkeypatch, argv):
-    if "fieldeval.logs.cli" not in cli.SUBCOMMAND_MODULES:
-        monkeypatch.setattr(cli, "SUBCOMMAND_MODULES", [*cli.SUBCOMMAND_MODULES, "fieldeval.logs.cli"])
+    if "fieldeval.commands.logs" not in cli.SUBCOMMAND_MODULES:
+        monkeypatch.setattr(cli, "SUBCOMMAND_MODULES", [*cli.SUBCOMMAND_MODULES, "fieldeval.commands.logs"])
     return cli.main(argv)
 
 

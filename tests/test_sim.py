@@ -26,7 +26,7 @@ import fieldeval
 from fieldeval.errors import FieldevalError
 from fieldeval.geometry import camera_rotation, ground_to_pixel, intrinsic_matrix
 from fieldeval.sim import SCENARIOS, simulate
-from fieldeval.sim import cli as sim_cli
+from fieldeval.commands import sim as sim_cli
 from fieldeval.sim.onboard import detect
 
 REPO = Path(fieldeval.__file__).resolve().parent.parent

@@ -15,7 +15,8 @@ from scipy.spatial import cKDTree
 
 from fieldeval.errors import FieldevalError
 from fieldeval.spray import canopy, droplets, dynamics, event_deposition, flight, hits, metrics, sweep
-from fieldeval.spray.cli import add_subcommands
+from fieldeval.commands.spray import add_subcommands
+from fieldeval.report.spray import write_outputs
 
 G = dynamics.G_M_S2
 MU = dynamics.MU_AIR_PA_S
@@ -435,7 +436,7 @@ def test_sweep_is_seeded_row_independent_and_xi_falls_with_height(tmp_path):
     assert again == [rows[3]]
     other = sweep.run(sweep.SweepSpec(heights_m=(0.3,), droplet_counts=(30,), repeats=3, seed=5))
     assert other[0]["deposition_rate"] != rows[3]["deposition_rate"]
-    paths = sweep.write_outputs(rows, tmp_path, sweep.SweepSpec(seed=4), view_droplets=10)
+    paths = write_outputs(rows, tmp_path, sweep.SweepSpec(seed=4), view_droplets=10)
     assert set(paths) == {
         "csv",
         "fig11_sweep",
@@ -458,14 +459,12 @@ def test_sweep_rejects_bad_input():
         sweep.run(sweep.SweepSpec(heights_m=(0.2,), droplet_counts=(10,), repeats=0))
 
 
-def test_sweep_spec_matches_the_keyword_form_and_is_frozen():
-    """The keyword wrappers (kept while ``spray/cli.py`` and ``papers/zhou2021.py`` call them) are the spec's path."""
+def test_sweep_spec_parameters_and_frozen():
+    """The spec records its own parameters, derives the nozzle line and cannot be changed."""
     import dataclasses
 
     spec = sweep.SweepSpec(heights_m=(0.3, 0.1), droplet_counts=(10,), repeats=2, seed=4, speed_m_s=0.5)
-    assert json.dumps(sweep.run(spec)) == json.dumps(sweep.run_sweep([0.3, 0.1], [10], 2, speed_m_s=0.5, seed=4))
     params = spec.parameters("cloud.ply")
-    assert params == sweep.sweep_parameters([0.3, 0.1], [10], 2, 0.5, 0.15, 0.01, 4, plant="cloud.ply")
     assert params["heights_m"] == [0.3, 0.1] and params["steps"] == 15          # 0.15 s / 0.01 s
     np.testing.assert_allclose(spec.nozzles_m(0.3)[[0, -1], 1], [0.5 * (0.005 - 0.075), 0.5 * (0.145 - 0.075)])
     with pytest.raises(dataclasses.FrozenInstanceError):

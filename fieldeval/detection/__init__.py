@@ -15,7 +15,7 @@
   (pycocotools), FPS.
 - :mod:`.detectors`: a detector from a name or a model file (Nasir Table 5 is built in
   :mod:`fieldeval.papers.nasir2023_table5`).
-- :mod:`.cli`: ``fieldeval detector train`` and ``fieldeval detector eval``.
+- the commands ``fieldeval detector train`` and ``fieldeval detector eval`` are in :mod:`fieldeval.commands.detection`.
 
 Every detector is a callable ``image_bgr (H x W x 3 uint8) -> (n, 5) float array`` of
 ``x_min, y_min, x_max, y_max, score`` in pixel-edge coordinates of the image given, the

@@ -116,9 +116,11 @@ def build(out_dir: Path, logs: list[str] | None, runs_dir: Path, progress: bool,
 def deposition_sweep(out_dir: Path, tables: dict[str, list[dict]]) -> list[Path]:
     """Zhou Fig 11-13: the paper's spray-height sweep (heights 0.1-0.5 m, 5-100 droplets,
     10 repeats); adds table ``deposition`` and rewrites tables.json."""
-    from ..spray.sweep import PAPER_DROPLET_COUNTS, PAPER_HEIGHTS_M, PAPER_REPEATS, run_sweep, write_sweep_outputs
+    from ..report.spray import write_outputs
+    from ..spray.sweep import SweepSpec, run
 
-    rows = run_sweep(PAPER_HEIGHTS_M, PAPER_DROPLET_COUNTS, PAPER_REPEATS, seed=0)
+    spec = SweepSpec(seed=0)   # the paper's grid: heights 0.1-0.5 m, 5-100 droplets, 10 repeats
+    rows = run(spec)
     tables["deposition"] = [{k: r[k] for k in DEPOSITION_COLUMNS} for r in rows]
     written = list(write_table(tables["deposition"], DEPOSITION_COLUMNS, out_dir, "deposition",
                                caption="Deposition rate xi (Eq 20: fraction of the sprayed mass that landed on "
@@ -126,6 +128,6 @@ def deposition_sweep(out_dir: Path, tables: dict[str, list[dict]]) -> list[Path]
                                        "the plant) by spray height and droplets per step, mean and standard "
                                        f"deviation over 10 repeats (Zhou et al. 2021, Fig 11; {GLOSSARY}).",
                                float_digits={"*": 3, "height_m": 1}).values())
-    written += [p for p in write_sweep_outputs(rows, out_dir, seed=0).values() if p.suffix == ".png"]
+    written += [p for p in write_outputs(rows, out_dir, spec).values() if p.suffix == ".png"]
     written.append(write_tables_json(tables, out_dir / "tables.json"))
     return written

@@ -5,7 +5,7 @@ sweeps over pipeline keys, and reports over a user's own runs.
 - :mod:`fieldeval.runs.compare`: ``fieldeval compare RUN_A RUN_B --fail-if EXPR`` (docs/compare.md).
 - :mod:`fieldeval.runs.sweep`: ``fieldeval sweep LOG --set SECTION.KEY=V1,V2 --out DIR``.
 - :mod:`fieldeval.runs.report`: ``fieldeval report RUN... --out DIR [--group-by LABEL]``.
-- :mod:`fieldeval.runs.cli`: the sub-commands ``runs``, ``compare``, ``sweep``, ``report``.
+- :mod:`fieldeval.commands.runs`: the sub-commands ``runs``, ``compare``, ``sweep``, ``report``.
 """
 
 #: Resamples of the bootstrap interval of ``fieldeval compare`` (here, so that building the

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 
 import numpy as np
 
@@ -143,7 +142,7 @@ class SweepSpec:
         }
 
 
-def _index_for(plant: np.ndarray | CloudIndex | None, spacing_m: float | None) -> CloudIndex:
+def index_for(plant: np.ndarray | CloudIndex | None, spacing_m: float | None) -> CloudIndex:
     if isinstance(plant, CloudIndex):
         return plant
     if plant is None:
@@ -153,7 +152,7 @@ def _index_for(plant: np.ndarray | CloudIndex | None, spacing_m: float | None) -
     return build_index(np.asarray(plant, dtype=float), spacing_m=spacing_m)
 
 
-def _pass_rng(seed: int, height_m: float, droplets: int, repeat: int) -> np.random.Generator:
+def pass_rng(seed: int, height_m: float, droplets: int, repeat: int) -> np.random.Generator:
     """The generator of repeat ``repeat`` of setting (h, n) (module doc, "Seeding")."""
     return np.random.default_rng([int(seed), int(round(height_m * 1e6)), int(droplets), repeat])
 
@@ -183,7 +182,7 @@ def run(spec: SweepSpec, plant: np.ndarray | CloudIndex | None = None) -> list[d
     (``canopy.place_on_ground``). Rows are sorted by height, then droplet count.
     """
     spec.validate()
-    index = _index_for(plant, spec.spacing_m)
+    index = index_for(plant, spec.spacing_m)
     p = spec.steps
     heights = sorted({float(h) for h in spec.heights_m})
     counts = sorted({int(n) for n in spec.droplet_counts})
@@ -205,7 +204,7 @@ def _fly_all(spec: SweepSpec, index: CloudIndex, keys: list[tuple[float, int, in
     bounds of pass g's droplets in it (``bounds[g]:bounds[g + 1]``)."""
     pos, vel, diam, group = [], [], [], []
     for g, (h, n, r) in enumerate(keys):
-        a, b, c = release(spec.nozzles_m(h), n, _pass_rng(spec.seed, h, n, r), spec.source, spec.speed_m_s)
+        a, b, c = release(spec.nozzles_m(h), n, pass_rng(spec.seed, h, n, r), spec.source, spec.speed_m_s)
         pos.append(a), vel.append(b), diam.append(c), group.append(np.full(len(c), g))
     landing = fly(np.concatenate(pos), np.concatenate(vel), np.concatenate(diam), index, spec.flight)
     return landing, np.searchsorted(np.concatenate(group), np.arange(len(keys) + 1))
@@ -227,84 +226,3 @@ def _row(h: float, n: int, steps: int, vals: list[tuple[float, float]]) -> dict:
         "cv_std": float(cv_ok.std(ddof=1)) if cv_ok.size > 1 else float("nan"),
         "cv_repeats": int(cv_ok.size),
     }
-
-
-def run_sweep(heights_m, droplet_counts, repeats: int, speed_m_s: float = 1.0, duration_s: float = 0.15,
-              step_s: float = 0.01, seed: int = 0, plant: np.ndarray | CloudIndex | None = None, *,
-              source: SourceParams = SourceParams(), flight: FlightParams = FlightParams(),
-              spacing_m: float | None = None, points_per_area: int = DEFAULT_POINTS_PER_AREA) -> list[dict]:
-    """:func:`run` of the :class:`SweepSpec` of these settings (the keyword form that
-    ``fieldeval spray simulate`` and ``fieldeval tables`` call)."""
-    spec = SweepSpec(heights_m, droplet_counts, repeats, speed_m_s, duration_s, step_s, seed, source, flight,
-                     spacing_m, points_per_area)
-    return run(spec, plant)
-
-
-def sweep_parameters(heights_m, droplet_counts, repeats, speed_m_s, duration_s, step_s, seed, *,
-                     source: SourceParams = SourceParams(), flight: FlightParams = FlightParams(),
-                     plant: str = "procedural cabbage", spacing_m: float | None = None,
-                     points_per_area: int = DEFAULT_POINTS_PER_AREA) -> dict:
-    """:meth:`SweepSpec.parameters` of these settings (keyword form, as :func:`run_sweep`)."""
-    spec = SweepSpec(heights_m, droplet_counts, repeats, speed_m_s, duration_s, step_s, seed, source, flight,
-                     spacing_m, points_per_area)
-    return spec.parameters(plant)
-
-
-def _csv_cell(v) -> str:
-    if v is None or (isinstance(v, float) and not np.isfinite(v)):
-        return ""
-    return repr(float(v)) if isinstance(v, float) else str(v)
-
-
-def write_outputs(rows: list[dict], out_dir: str | Path, spec: SweepSpec = SweepSpec(),
-                  plant: np.ndarray | CloudIndex | None = None, view_droplets: int = 80) -> dict[str, Path]:
-    """CSV of the rows and Fig 11-13-style figures in ``out_dir``; returns name -> path.
-
-    Fig 11: xi and c_v against droplet count per height (``fig11_sweep.png``) and against
-    height (``fig11_height.png``). Fig 12: top views of one pass per height (up to four) with
-    ``view_droplets`` droplets per step (``fig12_top_views.png``). Fig 13: front and oblique
-    views at 0.2 m, or the swept height nearest to it (``fig13_views.png``), and that pass's
-    deposit maps on the ground and on the plant (``deposit_maps.png``). The passes for the
-    views are re-simulated with ``spec``'s pass, source, flight and seed (same seeding as the
-    sweep's first repeat).
-    """
-    from ..io import atomic_write_text
-    from . import figures
-
-    if not rows:
-        raise FieldevalError("no sweep rows to write")
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    paths: dict[str, Path] = {}
-    lines = [",".join(ROW_FIELDS)] + [",".join(_csv_cell(row.get(k)) for k in ROW_FIELDS) for row in rows]
-    paths["csv"] = atomic_write_text(out / "spray_sweep.csv", "\n".join(lines) + "\n")
-    paths["fig11_sweep"] = figures.save(figures.sweep_figure(rows), out / "fig11_sweep.png")
-    paths["fig11_height"] = figures.save(figures.height_figure(rows), out / "fig11_height.png")
-    index = _index_for(plant, spec.spacing_m)
-    heights = sorted({float(r["height_m"]) for r in rows})
-    views = [(h, simulate_pass(index, h, view_droplets, _pass_rng(spec.seed, h, view_droplets, 0), spec))
-             for h in heights[:4]]
-    paths["fig12_top_views"] = figures.save(
-        figures.top_views_figure(index.points_m, views, view_droplets), out / "fig12_top_views.png"
-    )
-    h13 = min(heights, key=lambda h: (abs(h - 0.2), h))
-    lnd = simulate_pass(index, h13, view_droplets, _pass_rng(spec.seed, h13, view_droplets, 0), spec)
-    paths["fig13_views"] = figures.save(
-        figures.front_oblique_figure(index.points_m, lnd, h13, view_droplets), out / "fig13_views.png"
-    )
-    paths["deposit_maps"] = figures.save(
-        figures.deposit_maps_figure(index.points_m, lnd, h13, view_droplets), out / "deposit_maps.png"
-    )
-    return paths
-
-
-def write_sweep_outputs(rows: list[dict], out_dir: str | Path, *, seed: int = 0,
-                        plant: np.ndarray | CloudIndex | None = None, spacing_m: float | None = None,
-                        speed_m_s: float = 1.0, duration_s: float = 0.15, step_s: float = 0.01,
-                        source: SourceParams = SourceParams(), flight: FlightParams = FlightParams(),
-                        view_droplets: int = 80) -> dict[str, Path]:
-    """:func:`write_outputs` with the :class:`SweepSpec` of these settings (keyword form, as
-    :func:`run_sweep`)."""
-    spec = SweepSpec(speed_m_s=speed_m_s, duration_s=duration_s, step_s=step_s, seed=seed, source=source,
-                     flight=flight, spacing_m=spacing_m)
-    return write_outputs(rows, out_dir, spec, plant, view_droplets)

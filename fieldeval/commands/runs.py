@@ -34,7 +34,7 @@ def print_table(names: list[str], rows: list[tuple], out=None) -> None:
 
 
 def cmd_runs_list(args: argparse.Namespace) -> int:
-    from .registry import TABLE, fetch, quote
+    from ..runs.registry import TABLE, fetch, quote
 
     names, _ = fetch(args.registry, f"SELECT * FROM {TABLE} LIMIT 0")
     cols = [c for c in LIST_COLUMNS if c in names]
@@ -45,7 +45,7 @@ def cmd_runs_list(args: argparse.Namespace) -> int:
 
 
 def cmd_runs_show(args: argparse.Namespace) -> int:
-    from .registry import find_run
+    from ..runs.registry import find_run
 
     row = find_run(args.registry, args.id)
     for name, value in row.items():
@@ -55,7 +55,7 @@ def cmd_runs_show(args: argparse.Namespace) -> int:
 
 
 def cmd_runs_sql(args: argparse.Namespace) -> int:
-    from .registry import fetch
+    from ..runs.registry import fetch
 
     names, rows = fetch(args.registry, args.query)
     if args.csv:
@@ -72,7 +72,7 @@ def cmd_runs_sql(args: argparse.Namespace) -> int:
 def cmd_compare(args: argparse.Namespace) -> int:
     import fnmatch
 
-    from .compare import check_gates, comparison_rows, deviation_intervals, load_run, numeric_metrics, parse_gate
+    from ..runs.compare import check_gates, comparison_rows, deviation_intervals, load_run, numeric_metrics, parse_gate
 
     if args.bootstrap_samples < 1:
         raise FieldevalError(f"--bootstrap-samples {args.bootstrap_samples}: expected at least 1")
@@ -102,7 +102,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     from ..run import RunFailure
-    from .sweep import run_sweep
+    from ..runs.sweep import run_sweep
 
     def done(i: int, res) -> None:
         if isinstance(res, RunFailure):
@@ -120,7 +120,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from .report import write_report
+    from ..runs.report import write_report
 
     written = write_report(args.runs, args.out, group_by=args.group_by, registry=args.registry)
     print(f"fieldeval report: wrote {len(written)} files to {args.out} "
@@ -160,7 +160,7 @@ def add_subcommands(sub) -> None:
 
 
 def _add_compare(sub, reg_help: str) -> None:
-    from . import BOOTSTRAP_SAMPLES
+    from ..runs import BOOTSTRAP_SAMPLES
 
     p = sub.add_parser("compare", help="compare two runs: each metric, B - A, bootstrap CI; gate with --fail-if",
                        description="Print each numeric metric of runs A and B, the difference B - A and, for the "

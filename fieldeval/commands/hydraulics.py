@@ -11,7 +11,7 @@ from ..errors import FieldevalError
 
 def cmd_fit(args: argparse.Namespace) -> int:
     from ..io import write_json
-    from .valve_rsm import FACTORS, TERMS, fit_rsm, load_trials
+    from ..hydraulics.valve_rsm import FACTORS, TERMS, fit_rsm, load_trials
 
     trials = load_trials(args.input)
     fit = fit_rsm(trials, source=str(args.input))
@@ -91,7 +91,7 @@ def read_table4_log(path: str | Path) -> dict:
 
 def cmd_identify(args: argparse.Namespace) -> int:
     from ..io import write_json
-    from .identify import NASIR_TABLE4, identify_steady_state, steady_states
+    from ..hydraulics.identify import NASIR_TABLE4, identify_steady_state, steady_states
 
     t = read_table4_log(args.log)
     ss = steady_states(t["pressure"], t["pump"], t["valves"], t.get("flow"), min_hold_s=args.min_hold,

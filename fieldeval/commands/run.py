@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from .errors import FieldevalError
+from ..errors import FieldevalError
 
 
 def _progress(log_name: str):
@@ -17,9 +17,9 @@ def _progress(log_name: str):
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from .executors import output_dirs, run_logs
-    from .run import RunFailure, run_log
-    from .runs.registry import record_runs
+    from ..executors import output_dirs, run_logs
+    from ..run import RunFailure, run_log
+    from ..runs.registry import record_runs
 
     logs = [Path(p) for p in args.logs]
     _check_pipeline_arg(args.pipeline)
@@ -34,7 +34,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"fieldeval run: registry {registry} (run {run_id})", file=sys.stderr)
         print(summary_line(logs[0].name, run.metrics))
         if args.rerun:
-            from .report.rerun_export import export_rerun
+            from ..report.rerun_export import export_rerun
 
             recording = export_rerun(logs[0], outs[0], args.rerun, run.pipeline.topics.to_dict(), args.salvage)
             print(f"fieldeval run: Rerun recording {recording}", file=sys.stderr)
@@ -64,7 +64,7 @@ def _check_pipeline_arg(pipeline: str | None) -> None:
     the TOML reader); a bare name is looked up under pipelines/ later."""
     import os
 
-    from .inputs import require_regular_file
+    from ..inputs import require_regular_file
 
     if pipeline and os.path.lexists(pipeline):
         require_regular_file(pipeline, "pipeline file")
@@ -97,7 +97,7 @@ def _f(x, digits: int = 1) -> str:
 
 
 def cmd_tables(args: argparse.Namespace) -> int:
-    from .papers import PAPERS, build_paper_tables
+    from ..papers import PAPERS, build_paper_tables
 
     if args.logs and not args.paper:
         raise FieldevalError("--logs needs --paper (zhou2021 or nasir2023): the logs stand in for that paper's "

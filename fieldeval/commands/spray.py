@@ -125,10 +125,11 @@ def add_subcommands(subparsers) -> None:
 
 def cmd_simulate(args: argparse.Namespace) -> int:
     from ..io import write_json
-    from .canopy import load_point_cloud, place_on_ground, prepare_cloud
-    from .droplets import SourceParams, bernoulli_speed_m_s, load_stain_image, stain_droplets
-    from .flight import FlightParams
-    from .sweep import run_sweep, sweep_parameters, write_sweep_outputs
+    from ..spray.canopy import load_point_cloud, place_on_ground, prepare_cloud
+    from ..spray.droplets import SourceParams, bernoulli_speed_m_s, load_stain_image, stain_droplets
+    from ..spray.flight import FlightParams
+    from ..report.spray import write_outputs
+    from ..spray.sweep import SweepSpec, run
 
     if len(args.wind) != 3:
         raise FieldevalError(f"--wind needs three components X,Y,Z in m/s, got {args.wind}")
@@ -154,9 +155,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         raise FieldevalError(
             "--spacing 0 applies only to a --plant file; the procedural cabbage needs a spacing > 0"
         )
-    common = dict(speed_m_s=args.speed, duration_s=args.duration, step_s=args.step, seed=args.seed)
-    rows = run_sweep(args.heights, args.droplets, args.repeats, plant=plant, source=source, flight=flight,
-                     spacing_m=spacing, points_per_area=args.points_per_area, **common)  # fmt: skip
+    spec = SweepSpec(args.heights, args.droplets, args.repeats, args.speed, args.duration, args.step, args.seed,
+                     source, flight, spacing, args.points_per_area)
+    rows = run(spec, plant)
     print(f"{'height_m':>8} {'droplets':>8} {'xi':>7} {'xi_std':>7} {'c_v':>7} {'c_v_std':>7}")
     for r in rows:
         cells = [r["deposition_rate"], r["deposition_rate_std"], r["cv"], r["cv_std"]]
@@ -165,17 +166,13 @@ def cmd_simulate(args: argparse.Namespace) -> int:
             + " ".join("    n/a" if not math.isfinite(v) else f"{v:7.3f}" for v in cells)
         )
     if args.json:
-        params = sweep_parameters(args.heights, args.droplets, args.repeats, args.speed, args.duration, args.step,
-                                  args.seed, source=source, flight=flight, plant=plant_name, spacing_m=spacing,
-                                  points_per_area=args.points_per_area)  # fmt: skip
+        params = spec.parameters(plant_name)
         if args.stain_image:
             params["stain_image"] = str(args.stain_image)
         write_json(args.json, {"rows": rows, "parameters": params})
         print(f"wrote {args.json}")
     if args.out:
-        paths = write_sweep_outputs(
-            rows, args.out, plant=plant, spacing_m=spacing, source=source, flight=flight, **common
-        )
+        paths = write_outputs(rows, args.out, spec, plant)
         for path in paths.values():
             print(f"wrote {path}")
     return 0

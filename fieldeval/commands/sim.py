@@ -33,7 +33,7 @@ def add_subcommands(subparsers) -> None:
 
 
 def run_simulate(args: argparse.Namespace) -> int:
-    from . import SCENARIOS, simulate, table4_bench, valve_bench
+    from ..sim import SCENARIOS, simulate, table4_bench, valve_bench
 
     benches = {valve_bench.BENCH_SCENARIO: (valve_bench.BENCH_DESCRIPTION, valve_bench.simulate_valve_bench,
                                             "fieldeval valve fit"),

@@ -97,7 +97,7 @@ def _classes(text: str | None) -> list[str] | None:
 
 
 def _load(data: list[str], classes: list[str] | None, every: int):
-    from .data import load_data
+    from ..detection.data import load_data
 
     if every < 1:
         raise FieldevalError(f"--every must be >= 1, got {every}")
@@ -105,7 +105,7 @@ def _load(data: list[str], classes: list[str] | None, every: int):
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from .train import TrainConfig, train
+    from ..detection.train import TrainConfig, train
 
     if args.minutes <= 0 or args.epochs <= 0:
         raise FieldevalError("--minutes and --epochs must be positive")
@@ -133,8 +133,8 @@ def _fmt(v) -> str:
 
 def cmd_eval(args: argparse.Namespace) -> int:
     from ..io import write_json
-    from .detectors import classical, load_model
-    from .evaluate import evaluate_detector
+    from ..detection.detectors import classical, load_model
+    from ..detection.evaluate import evaluate_detector
 
     if args.detector:
         section = None

@@ -1,4 +1,5 @@
-"""Fig 11-13-style plots of the spray simulation (Zhou et al. 2021).
+"""Fig 11-13-style plots of the spray simulation (Zhou et al. 2021), and
+:func:`write_outputs`, which writes a sweep's CSV and those figures.
 
 Figures are built with ``matplotlib.figure.Figure`` (no pyplot state, no GUI backend) and saved
 atomically as PNG without the matplotlib version stamp, so identical data give identical files
@@ -16,9 +17,12 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.ticker import MaxNLocator
 
-from ..io import atomic_write_bytes
-from ..report.figures import finish
-from .flight import PLANT, Landing
+from ..errors import FieldevalError
+from ..io import atomic_write_bytes, atomic_write_text
+from ..spray.flight import PLANT, Landing
+from ..spray.hits import CloudIndex
+from ..spray.sweep import ROW_FIELDS, SweepSpec, index_for, pass_rng, simulate_pass
+from .figures import finish
 
 
 def save(fig: Figure, path: str | Path, dpi: int = 110) -> Path:
@@ -157,7 +161,7 @@ def deposit_maps_figure(
     cloud: np.ndarray, lnd: Landing, height_m: float, droplets: int, cell_m: float = 0.005
 ) -> Figure:
     """Top-view deposit maps (mass per ``cell_m`` cell, mg): (a) on the ground, (b) on the plant."""
-    from .metrics import deposit_map_kg
+    from ..spray.metrics import deposit_map_kg
 
     lo, hi = cloud.min(axis=0), cloud.max(axis=0)
     half = 0.75 * float(max(hi[0] - lo[0], hi[1] - lo[1]))
@@ -179,3 +183,48 @@ def deposit_maps_figure(
                 "(a) on the ground, (b) on the plant; white: no deposit.",
            legend=(handles, ["plant point cloud (b)"]))
     return fig
+
+
+def _csv_cell(v) -> str:
+    if v is None or (isinstance(v, float) and not np.isfinite(v)):
+        return ""
+    return repr(float(v)) if isinstance(v, float) else str(v)
+
+
+def write_outputs(rows: list[dict], out_dir: str | Path, spec: SweepSpec = SweepSpec(),
+                  plant: np.ndarray | CloudIndex | None = None, view_droplets: int = 80) -> dict[str, Path]:
+    """CSV of the rows and Fig 11-13-style figures in ``out_dir``; returns name -> path.
+
+    Fig 11: xi and c_v against droplet count per height (``fig11_sweep.png``) and against
+    height (``fig11_height.png``). Fig 12: top views of one pass per height (up to four) with
+    ``view_droplets`` droplets per step (``fig12_top_views.png``). Fig 13: front and oblique
+    views at 0.2 m, or the swept height nearest to it (``fig13_views.png``), and that pass's
+    deposit maps on the ground and on the plant (``deposit_maps.png``). The passes for the
+    views are re-simulated with ``spec``'s pass, source, flight and seed (same seeding as the
+    sweep's first repeat).
+    """
+    if not rows:
+        raise FieldevalError("no sweep rows to write")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths: dict[str, Path] = {}
+    lines = [",".join(ROW_FIELDS)] + [",".join(_csv_cell(row.get(k)) for k in ROW_FIELDS) for row in rows]
+    paths["csv"] = atomic_write_text(out / "spray_sweep.csv", "\n".join(lines) + "\n")
+    paths["fig11_sweep"] = save(sweep_figure(rows), out / "fig11_sweep.png")
+    paths["fig11_height"] = save(height_figure(rows), out / "fig11_height.png")
+    index = index_for(plant, spec.spacing_m)
+    heights = sorted({float(r["height_m"]) for r in rows})
+    views = [(h, simulate_pass(index, h, view_droplets, pass_rng(spec.seed, h, view_droplets, 0), spec))
+             for h in heights[:4]]
+    paths["fig12_top_views"] = save(
+        top_views_figure(index.points_m, views, view_droplets), out / "fig12_top_views.png"
+    )
+    h13 = min(heights, key=lambda h: (abs(h - 0.2), h))
+    lnd = simulate_pass(index, h13, view_droplets, pass_rng(spec.seed, h13, view_droplets, 0), spec)
+    paths["fig13_views"] = save(
+        front_oblique_figure(index.points_m, lnd, h13, view_droplets), out / "fig13_views.png"
+    )
+    paths["deposit_maps"] = save(
+        deposit_maps_figure(index.points_m, lnd, h13, view_droplets), out / "deposit_maps.png"
+    )
+    return paths
