@@ -106,8 +106,8 @@ def main() -> None:
     import pandas as pd
 
     from fieldeval.hydraulics import experiments
-    from fieldeval.hydraulics.control import make_controller
     from fieldeval.hydraulics.boom import BoomParams, open_count, valve_opening
+    from fieldeval.hydraulics.control import make_controller
     from fieldeval.hydraulics.replay import resimulate
     from fieldeval.hydraulics.simulate import simulate
     from fieldeval.units import PA_PER_PSI
@@ -131,7 +131,7 @@ def main() -> None:
         cases.append((f"closed loop {name}, controller {rate:g} Hz",
                       dict(controller=make_controller(name, p, p_ref, rate_hz=rate), n_open=nn)))
     for label, kw in cases:
-        s = best_of(lambda: simulate(a, p, dt, **kw), args.repeat)
+        s = best_of(lambda kw=kw: simulate(a, p, dt, **kw), args.repeat)
         print(f"  {label:<44s} {s * 1e3:8.2f} ms  {args.seconds / s:8.0f} x real time  {s / n * 1e9:6.0f} ns/step")
     s = best_of(lambda: resimulate(valves, "df_cascaded", p_ref, p, t_end_ns=n * 1_000_000), args.repeat)
     print(f"  {'resimulate (openings, tuning, DataFrame)':<44s} {s * 1e3:8.2f} ms  {args.seconds / s:8.0f} x real time")

@@ -51,7 +51,8 @@ def main() -> None:
             lnd = flight.fly(pos, vel, diam, index, params)
             xi = metrics.deposition_rate(lnd.mass_kg, lnd.on_plant)
             print(
-                f"fly {n} droplets, h = {height} m, {drag:16s}: {sec:.3f} s  (xi = {xi:.3f}, {np.bincount(lnd.fate, minlength=4).tolist()} ground/plant/rest/air)"
+                f"fly {n} droplets, h = {height} m, {drag:16s}: {sec:.3f} s  (xi = {xi:.3f}, "
+                f"{np.bincount(lnd.fate, minlength=4).tolist()} ground/plant/rest/air)"
             )
 
     rng = np.random.default_rng(1)

@@ -43,9 +43,8 @@ sys.path.insert(0, str(ROOT))
 
 from fieldeval import geometry  # noqa: E402
 from fieldeval.config import load_pipeline  # noqa: E402
-from fieldeval.evaluation.detection import detection_prf  # noqa: E402
-
 from fieldeval.detection import exg as D  # noqa: E402
+from fieldeval.evaluation.detection import detection_prf  # noqa: E402
 from fieldeval.sections import Detect  # noqa: E402
 from fieldeval.stages.detect import make_detector  # noqa: E402
 

@@ -116,11 +116,11 @@ def main() -> None:
     import torch
 
     from fieldeval.config import DEFAULTS
+    from fieldeval.detection.augment import AugmentConfig
     from fieldeval.detection.data import load_yolo_folder
     from fieldeval.detection.detectors import classical
     from fieldeval.detection.infer import GridCnnDetector
     from fieldeval.detection.scenes import group_folds, scene_groups
-    from fieldeval.detection.augment import AugmentConfig
     from fieldeval.detection.train import TrainConfig, train
 
     warnings.simplefilter("ignore")

@@ -22,10 +22,8 @@ def format_warning(message, category=None, filename=None, lineno=None, line=None
 
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
     stream = file if file is not None else sys.stderr
-    try:
+    with contextlib.suppress(OSError, ValueError):   # stderr gone (closed pipe): nothing to tell
         stream.write(format_warning(message, category, filename, lineno, line))
-    except (OSError, ValueError):       # stderr gone (closed pipe): nothing to tell
-        pass
 
 
 @contextlib.contextmanager

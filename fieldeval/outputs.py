@@ -46,8 +46,8 @@ import shutil
 import sys
 import threading
 import time
+from collections.abc import Iterable, Iterator
 from pathlib import Path
-from typing import Iterable, Iterator
 
 from .errors import FieldevalError
 from .io import unique_name, write_new_file

@@ -19,9 +19,9 @@ import io
 import math
 import os
 import struct
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable
 
 import cv2
 import numpy as np
@@ -67,14 +67,15 @@ class LogContent:
     """Everything needed to write a log back: channels with their schemas, messages, metadata."""
 
     profile: str
-    channels: list[tuple[str, str, str, bytes, str, dict]]   # topic, schema name, schema encoding, schema data, message encoding, metadata
+    # topic, schema name, schema encoding, schema data, message encoding, metadata
+    channels: list[tuple[str, str, str, bytes, str, dict]]
     messages: list[Msg]
     metadata: dict[str, dict[str, str]]
 
     def of(self, topic: str) -> list[Msg]:
         return [m for m in self.messages if m.topic == topic]
 
-    def replace(self, messages: Iterable[Msg] | None = None, metadata: dict | None = None) -> "LogContent":
+    def replace(self, messages: Iterable[Msg] | None = None, metadata: dict | None = None) -> LogContent:
         return LogContent(self.profile, self.channels, list(self.messages if messages is None else messages),
                           self.metadata if metadata is None else metadata)
 

@@ -15,9 +15,10 @@ from __future__ import annotations
 import json
 import math
 import shutil
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import cv2
 import numpy as np
@@ -248,7 +249,7 @@ def make_tiny_log(n_frames: int = 20, frame_hz: float = 10.0, *, width: int = 64
 
     # true boom pose
     rows = []
-    for k, t in enumerate(ticks(pose_hz, 6_000_000)):
+    for _k, t in enumerate(ticks(pose_hz, 6_000_000)):
         x, y, z = 0.01, 0.5 * (t - t0_ns) / 1e9, 0.3
         if add("gt_pose", {"header": header(t, "field"),
                            "pose": {"position": {"x": x, "y": y, "z": z},

@@ -39,17 +39,17 @@ from __future__ import annotations
 import json
 import math
 import tomllib
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
 
 import cv2
 import numpy as np
 import pandas as pd
+from conftest import aral_tobacco_dir
 from mcap.writer import CompressionType
 from mcap_ros2.writer import Writer as Ros2Writer
 
-from conftest import aral_tobacco_dir
 from fieldeval.logs.msgdefs import msgdef_text
 
 REPO = Path(__file__).resolve().parents[1]

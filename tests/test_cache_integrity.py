@@ -144,10 +144,12 @@ def test_unusable_cache_folder_warns_once_and_runs_without(ref, tmp_path, capfd,
 
 def test_run_without_any_cache_gives_the_same_bytes(ref, tmp_path):
     """Without a cache, later stages still see the stored (decoded) values: identical results."""
-    from fieldeval.pipeline import run_stages  # the library entry point, cache_dir=None
     from fieldeval.config import load_pipeline
     from fieldeval.logs.reader import open_log
-    from fieldeval.pipeline import file_sha256
+    from fieldeval.pipeline import (
+        file_sha256,
+        run_stages,  # the library entry point, cache_dir=None
+    )
     from fieldeval.stages import STAGES
 
     with open_log(E1) as log:

@@ -8,7 +8,6 @@ import sys
 from pathlib import Path
 
 import pytest
-
 from logfactory import write_tiny_log
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -14,8 +14,8 @@ import pytest
 from logfactory import write_tiny_log
 from test_detection_model import SMALL, synthetic
 
-from fieldeval.config import load_pipeline
 from fieldeval.commands import detection as cli
+from fieldeval.config import load_pipeline
 from fieldeval.detection.train import TrainConfig, train
 from fieldeval.errors import FieldevalError
 from fieldeval.logs.reader import open_log

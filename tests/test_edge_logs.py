@@ -25,10 +25,10 @@ import cv2
 import numpy as np
 import pandas as pd
 import pytest
-from mcap.stream_reader import StreamReader
-from mcap.records import Channel, Message
-
 import realfield
+from mcap.records import Channel, Message
+from mcap.stream_reader import StreamReader
+
 from fieldeval.run import run_log
 
 NS = 1_000_000_000

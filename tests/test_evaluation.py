@@ -30,7 +30,6 @@ from fieldeval.evaluation import (
 from fieldeval.evaluation import stats as stats_mod
 from fieldeval.evaluation.deviation import overlap_pairs
 
-
 # ---------------------------------------------------------------- helpers
 
 def plants_df(rows):

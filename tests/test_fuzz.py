@@ -32,20 +32,21 @@ import tempfile
 import traceback
 import warnings
 from collections import Counter
-from contextlib import contextmanager
+from collections.abc import Callable
+from contextlib import contextmanager, suppress
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
+import hostile as h
 import pytest
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
+from logfactory import make_tiny_log, write_mcap, write_rosbag1, write_rosbag2
 
-import hostile as h
 from fieldeval.config import load_pipeline
 from fieldeval.errors import FieldevalError
 from fieldeval.logs import ground_truth, images, roles, signals
 from fieldeval.logs.reader import open_log
-from logfactory import make_tiny_log, write_mcap, write_rosbag1, write_rosbag2
 
 EXAMPLES = int(os.environ.get("FIELDEVAL_FUZZ_EXAMPLES", "0"))
 COLLECT = os.environ.get("FIELDEVAL_FUZZ_COLLECT")
@@ -162,7 +163,7 @@ def _report():
     """Bound the address space while fuzzing (an absurd allocation becomes a MemoryError,
     not an OOM kill), and write the collected report at the end."""
     soft, hard = resource.getrlimit(resource.RLIMIT_AS)
-    vm_kb = next(int(ln.split()[1]) for ln in open("/proc/self/status") if ln.startswith("VmSize:"))
+    vm_kb = next(int(ln.split()[1]) for ln in Path("/proc/self/status").read_text().splitlines() if ln.startswith("VmSize:"))
     limit = vm_kb * 1024 + 6 * 2**30
     if hard == resource.RLIM_INFINITY or limit < hard:
         resource.setrlimit(resource.RLIMIT_AS, (limit, hard))
@@ -269,10 +270,8 @@ def read_everything(path: Path) -> None:
         present = roles.resolve_roles(log)
         steps += [(lambda r=r, t=t: READERS[r](log, t)) for r, t in present.items() if t and r in READERS]
         for step in steps:
-            try:
+            with suppress(FieldevalError):
                 step()
-            except FieldevalError:
-                pass
 
 
 def _fresh(name: str) -> Path:

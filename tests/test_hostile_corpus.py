@@ -27,10 +27,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import hostile as h
 import pandas as pd
 import pytest
-
-import hostile as h
 
 pytestmark = pytest.mark.slow
 

@@ -11,16 +11,45 @@ import pytest
 
 from fieldeval.errors import FieldevalError
 from fieldeval.hydraulics import experiments as ex
-from fieldeval.hydraulics.control import (CascadeGains, CascadedController, ControllerConfig, cascade_gains_from_pid,
-                                          feedforward_from_plant, feedforward_from_table, linearized_loop,
-                                          make_controller, ultimate_gain, ziegler_nichols, ziegler_nichols_step)
-from fieldeval.hydraulics.identify import (NASIR_TABLE4, fit_fopdt, fit_step_response, identify_steady_state,
-                                           nozzle_coefficients, steady_states)
+from fieldeval.hydraulics.boom import (
+    BoomParams,
+    nozzle_flow_lpm,
+    open_count,
+    params_for_rig,
+    pump_flow_lpm,
+    pump_free_flow_lpm,
+    pwm_for_flow,
+    valve_opening,
+)
+from fieldeval.hydraulics.control import (
+    CascadedController,
+    CascadeGains,
+    ControllerConfig,
+    cascade_gains_from_pid,
+    feedforward_from_plant,
+    feedforward_from_table,
+    linearized_loop,
+    make_controller,
+    ultimate_gain,
+    ziegler_nichols,
+    ziegler_nichols_step,
+)
+from fieldeval.hydraulics.identify import (
+    NASIR_TABLE4,
+    fit_fopdt,
+    fit_step_response,
+    identify_steady_state,
+    nozzle_coefficients,
+    steady_states,
+)
 from fieldeval.hydraulics.indices import error_indices, lowpass, settle_time, snr_db, step_metrics
-from fieldeval.hydraulics.boom import (BoomParams, nozzle_flow_lpm, open_count, params_for_rig, pump_flow_lpm,
-                                       pump_free_flow_lpm, pwm_for_flow, valve_opening)
-from fieldeval.hydraulics.replay import (control_metrics, evaluate_pressure, nozzle_volumes_l, resimulate,
-                                         sprayed_volume_l)
+from fieldeval.hydraulics.replay import (
+    control_metrics,
+    evaluate_pressure,
+    nozzle_volumes_l,
+    resimulate,
+    sprayed_volume_l,
+)
 from fieldeval.hydraulics.simulate import simulate
 from fieldeval.papers.nasir2023 import plot_fig12, write_hydraulics_tables
 from fieldeval.units import NS, PA_PER_PSI

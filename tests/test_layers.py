@@ -21,3 +21,13 @@ def test_import_layers_contract_is_kept():
     res = subprocess.run(cmd + ["--no-cache"], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stdout[-4000:] + res.stderr[-2000:]
     assert "1 kept, 0 broken" in res.stdout
+
+
+def test_ruff_is_clean():
+    """The lint configuration of pyproject.toml ([tool.ruff]) holds over the package, the tests
+    and the benchmarks."""
+    exe = Path(sys.executable).with_name("ruff")
+    cmd = [str(exe)] if exe.exists() else [shutil.which("ruff") or "ruff"]
+    res = subprocess.run(cmd + ["check", "fieldeval", "tests", "benchmarks"], cwd=ROOT, capture_output=True,
+                         text=True, timeout=300)
+    assert res.returncode == 0, res.stdout[-4000:] + res.stderr[-2000:]

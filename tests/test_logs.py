@@ -367,15 +367,13 @@ def test_file_cut_in_its_summary_loses_nothing(damaged_src, tmp_path):
 def test_truncated_ros1_bag_and_garbage_give_clean_errors(logs, tmp_path):
     data = Path(logs["rosbags-ros1"][0]).read_bytes()
     (tmp_path / "cut.bag").write_bytes(data[: len(data) // 2])
-    with pytest.raises(FieldevalError, match=r"cut\.bag"):
-        with open_log(tmp_path / "cut.bag") as log:
-            list(log.raw_messages())
+    with pytest.raises(FieldevalError, match=r"cut\.bag"), open_log(tmp_path / "cut.bag") as log:
+        list(log.raw_messages())
     (tmp_path / "junk.mcap").write_bytes(b"\x89MCAP0\r\n" + bytes(range(256)) * 3)
     with pytest.raises(FieldevalError, match=r"junk\.mcap: damaged log: unreadable record .*nothing readable survives"):
         open_log(tmp_path / "junk.mcap")
-    with pytest.warns(LogDamageWarning):
-        with open_log(tmp_path / "junk.mcap", salvage=True) as log:
-            assert log.topics() == {} and log.start_ns is None
+    with pytest.warns(LogDamageWarning), open_log(tmp_path / "junk.mcap", salvage=True) as log:
+        assert log.topics() == {} and log.start_ns is None
 
 
 def test_undecodable_message_names_topic_and_time(tmp_path):
@@ -390,9 +388,8 @@ def test_undecodable_message_names_topic_and_time(tmp_path):
         cid = w.register_channel("/boom/pressure", "cdr", sid)
         w.add_message(cid, log_time=T0_NS + 42, data=b"\x00\x01\x00\x00\x07", publish_time=T0_NS + 42)
         w.finish()
-    with open_log(path) as log:
-        with pytest.raises(FieldevalError, match=rf"/boom/pressure at log time {T0_NS + 42} .*FluidPressure"):
-            signals.read_pressure(log)
+    with open_log(path) as log, pytest.raises(FieldevalError, match=rf"/boom/pressure at log time {T0_NS + 42} .*FluidPressure"):
+        signals.read_pressure(log)
 
 
 # --------------------------------------------------------------------------------------
@@ -430,10 +427,9 @@ def test_missing_role_topic_lists_the_topics(tmp_path):
 def test_wrong_type_on_a_role_topic(tmp_path):
     tiny = write_tiny_log(tmp_path / "a.mcap", 3, roles=["pressure", "pump"],
                           topics={"pump": "/boom/pressure2"})
-    with open_log(tiny.path) as log:
-        with pytest.raises(FieldevalError, match=r"topic '/boom/pressure2' for role 'pressure'.*carries "
-                                                 r"std_msgs/msg/Float32; role 'pressure' reads sensor_msgs/msg/FluidPressure"):
-            signals.read_pressure(log, "/boom/pressure2")
+    with open_log(tiny.path) as log, pytest.raises(FieldevalError, match=r"topic '/boom/pressure2' for role 'pressure'.*carries "
+                                             r"std_msgs/msg/Float32; role 'pressure' reads sensor_msgs/msg/FluidPressure"):
+        signals.read_pressure(log, "/boom/pressure2")
 
 
 def _string_log(path, topic, payloads):
@@ -463,9 +459,8 @@ def _string_log(path, topic, payloads):
 def test_malformed_ground_truth_names_topic_time_and_path(tmp_path, role, payload, pattern):
     topic = roles.DEFAULT_TOPICS[role]
     path = _string_log(tmp_path / "gt.mcap", topic, [payload])
-    with open_log(path) as log:
-        with pytest.raises(FieldevalError, match=rf"topic {topic} at log time {T0_NS + 10**9} .*{pattern}"):
-            read_table(log, role)
+    with open_log(path) as log, pytest.raises(FieldevalError, match=rf"topic {topic} at log time {T0_NS + 10**9} .*{pattern}"):
+        read_table(log, role)
 
 
 def test_wheel_joint_missing_and_valve_count_changes(tmp_path):
@@ -536,7 +531,7 @@ def test_schemas_are_valid_draft_2020_12():
 
     from fieldeval.resources import schemas_dir
 
-    for role, (ident, name) in ground_truth.GT_SCHEMAS.items():
+    for _role, (ident, name) in ground_truth.GT_SCHEMAS.items():
         schema = json.loads((schemas_dir() / name).read_text())
         Draft202012Validator.check_schema(schema)
         assert schema["$schema"] == "https://json-schema.org/draft/2020-12/schema" and schema["$id"]

@@ -10,11 +10,11 @@ import json
 from pathlib import Path
 
 import pytest
+from logfactory import write_tiny_log
 
 from fieldeval.config import resolve_pipeline_path, shipped_pipeline
 from fieldeval.errors import FieldevalError
 from fieldeval.run import pipeline_for_log
-from logfactory import write_tiny_log
 
 ROOT = Path(__file__).resolve().parent.parent
 SHIPPED = (ROOT / "pipelines" / "zhou2021.toml").resolve()

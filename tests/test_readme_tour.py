@@ -20,7 +20,6 @@ import sys
 from pathlib import Path
 
 import pytest
-
 from conftest import REPO, aral_tobacco_present, shared_data_dir, skip_reason
 
 README = REPO / "README.md"

@@ -22,9 +22,9 @@ import tomllib
 import numpy as np
 import pandas as pd
 import pytest
-
 import realfield
 from conftest import aral_tobacco_present, skip_reason
+
 from fieldeval.run import run_log
 
 if not aral_tobacco_present():

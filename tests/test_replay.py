@@ -8,9 +8,9 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+from logfactory import convert_log
 
 from fieldeval.run import run_log
-from logfactory import convert_log
 
 SAMPLES = Path(__file__).resolve().parent.parent / "sample_logs"
 E1 = SAMPLES / "zhou2021_E1.mcap"

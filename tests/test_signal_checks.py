@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from logfactory import Event, make_tiny_log, write_mcap
 
 from fieldeval.config import load_pipeline
 from fieldeval.errors import FieldevalError
@@ -29,7 +30,6 @@ from fieldeval.logs.roles import DEFAULT_TOPICS
 from fieldeval.logs.signals import increasing_run
 from fieldeval.logs.writer import header
 from fieldeval.stages.read import read
-from logfactory import Event, make_tiny_log, write_mcap
 
 ROOT = Path(__file__).resolve().parent.parent
 SAMPLES = ROOT / "sample_logs"

@@ -23,10 +23,10 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
 import fieldeval
+from fieldeval.commands import sim as sim_cli
 from fieldeval.errors import FieldevalError
 from fieldeval.geometry import camera_rotation, ground_to_pixel, intrinsic_matrix
 from fieldeval.sim import SCENARIOS, simulate
-from fieldeval.commands import sim as sim_cli
 from fieldeval.sim.onboard import detect
 
 REPO = Path(fieldeval.__file__).resolve().parent.parent
@@ -508,7 +508,7 @@ def test_logged_pressure_follows_the_valves(logs):
     assert p.std() > 3 * before.std()             # valve switching disturbs it
     assert p.max() < 1.45 * 137895.0
     pwm = np.array([m.data for _, m in log["topics"]["/pump/command"]])
-    assert 0 <= pwm.min() and pwm.max() <= 255
+    assert pwm.min() >= 0 and pwm.max() <= 255
 
 
 # ---------------------------------------------------------------- overrides and determinism

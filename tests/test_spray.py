@@ -13,10 +13,10 @@ from scipy.integrate import solve_ivp
 from scipy.optimize import brentq
 from scipy.spatial import cKDTree
 
-from fieldeval.errors import FieldevalError
-from fieldeval.spray import canopy, droplets, dynamics, event_deposition, flight, hits, metrics, sweep
 from fieldeval.commands.spray import add_subcommands
+from fieldeval.errors import FieldevalError
 from fieldeval.report.spray import write_outputs
+from fieldeval.spray import canopy, droplets, dynamics, event_deposition, flight, hits, metrics, sweep
 
 G = dynamics.G_M_S2
 MU = dynamics.MU_AIR_PA_S

@@ -12,9 +12,21 @@ import pytest
 
 from fieldeval.cli import main
 from fieldeval.errors import FieldevalError
-from fieldeval.hydraulics.valve_rsm import (CSV_COLUMNS, FACTORS, TERMS, ZHOU_EQ5, box_behnken, extract_pulses,
-                                            fit_rsm, load_trials, minimize_in_box, predict, read_bench_log,
-                                            timing_from_fit, trials_from_log)
+from fieldeval.hydraulics.valve_rsm import (
+    CSV_COLUMNS,
+    FACTORS,
+    TERMS,
+    ZHOU_EQ5,
+    box_behnken,
+    extract_pulses,
+    fit_rsm,
+    load_trials,
+    minimize_in_box,
+    predict,
+    read_bench_log,
+    timing_from_fit,
+    trials_from_log,
+)
 from fieldeval.logs.writer import McapLogWriter, header
 from fieldeval.sim.valve_bench import closing_time_s, simulate_valve_bench
 

@@ -132,9 +132,9 @@ def _fmt(v) -> str:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from ..io import write_json
     from ..detection.detectors import classical, load_model
     from ..detection.evaluate import evaluate_detector
+    from ..io import write_json
 
     if args.detector:
         section = None

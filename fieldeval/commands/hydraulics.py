@@ -10,8 +10,8 @@ from ..errors import FieldevalError
 
 
 def cmd_fit(args: argparse.Namespace) -> int:
-    from ..io import write_json
     from ..hydraulics.valve_rsm import FACTORS, TERMS, fit_rsm, load_trials
+    from ..io import write_json
 
     trials = load_trials(args.input)
     fit = fit_rsm(trials, source=str(args.input))
@@ -90,8 +90,8 @@ def read_table4_log(path: str | Path) -> dict:
 
 
 def cmd_identify(args: argparse.Namespace) -> int:
-    from ..io import write_json
     from ..hydraulics.identify import NASIR_TABLE4, identify_steady_state, steady_states
+    from ..io import write_json
 
     t = read_table4_log(args.log)
     ss = steady_states(t["pressure"], t["pump"], t["valves"], t.get("flow"), min_hold_s=args.min_hold,

@@ -125,10 +125,10 @@ def add_subcommands(subparsers) -> None:
 
 def cmd_simulate(args: argparse.Namespace) -> int:
     from ..io import write_json
+    from ..report.spray import write_outputs
     from ..spray.canopy import load_point_cloud, place_on_ground, prepare_cloud
     from ..spray.droplets import SourceParams, bernoulli_speed_m_s, load_stain_image, stain_droplets
     from ..spray.flight import FlightParams
-    from ..report.spray import write_outputs
     from ..spray.sweep import SweepSpec, run
 
     if len(args.wind) != 3:

@@ -14,8 +14,8 @@ A detector is any callable ``image_bgr (H x W x 3 uint8) -> (n, 5) float array``
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import cv2
 import numpy as np
@@ -124,7 +124,7 @@ def merge_by_centre_distance(boxes: np.ndarray, max_distance_px: float) -> np.nd
         np.fill_diagonal(d, np.inf)
         parent = np.arange(len(boxes))
 
-        def find(i: int) -> int:
+        def find(i: int, parent: np.ndarray = parent) -> int:
             while parent[i] != i:
                 parent[i] = parent[parent[i]]
                 i = parent[i]

@@ -372,12 +372,12 @@ def fit_fopdt(t_s, y, du: float) -> dict:
     T0 = max(t63 - l0, (t[1] - t[0]))
 
     def f(x):
-        k, l, tc, b = x
-        z = np.clip(t - l, 0.0, None)
+        k, dead_s, tc, b = x
+        z = np.clip(t - dead_s, 0.0, None)
         return b + k * du * (1 - np.exp(-z / tc)) - y
 
     res = least_squares(f, [k0, max(l0, 1e-6), T0, y0],
                         bounds=([-np.inf, 0.0, 1e-9, -np.inf], [np.inf, t[-1], np.inf, np.inf]))
-    k, l, tc, b = res.x
-    return {"gain": float(k), "dead_time_s": float(l), "time_constant_s": float(tc), "y0": float(b),
+    k, dead_s, tc, b = res.x
+    return {"gain": float(k), "dead_time_s": float(dead_s), "time_constant_s": float(tc), "y0": float(b),
             "r2": _r2(y, res.fun + y)}

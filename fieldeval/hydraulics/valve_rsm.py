@@ -188,7 +188,7 @@ def fit_rsm(df: pd.DataFrame, source: str = "valve trials") -> dict:
     m = models["y_ms"]
     return {"coefficients": m["coefficients"], "r2": m["r2"], "r2_adj": m["r2_adj"], "rmse_ms": m["rmse_ms"],
             "n_trials": n, "levels": levels,
-            "bounds": {f: [float(l), float(h)] for f, l, h in zip(FACTORS, lo, hi)},
+            "bounds": {f: [float(a), float(b)] for f, a, b in zip(FACTORS, lo, hi)},
             "optimum": opt, "models": models}
 
 
@@ -346,11 +346,11 @@ def read_bench_log(path: str | Path, *, pressure_topic: str = TOPIC_PRESSURE, va
                                        *(float(d[k]) for k in FACTORS)))
                     except (ValueError, KeyError, TypeError) as exc:
                         raise FieldevalError(f"{path}: {trial_topic} at log time {message.log_time}: expected JSON "
-                                             f"with {', '.join(FACTORS)} ({exc})")
+                                             f"with {', '.join(FACTORS)} ({exc})") from None
     except FieldevalError:
         raise
     except Exception as exc:                  # McapError, struct.error, zstd errors, decode errors ...
-        raise FieldevalError(f"{path}: cannot read as MCAP ({type(exc).__name__}: {exc})")
+        raise FieldevalError(f"{path}: cannot read as MCAP ({type(exc).__name__}: {exc})") from None
     if not prs:
         raise FieldevalError(f"{path}: no messages on the pressure topic {pressure_topic} "
                              "(sensor_msgs/msg/FluidPressure near the nozzle, >= 1 kHz)")
@@ -403,7 +403,7 @@ def load_trials(path: str | Path) -> pd.DataFrame:
         try:
             df = pd.read_csv(path)
         except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
-            raise FieldevalError(f"{path}: not a readable CSV ({exc})")
+            raise FieldevalError(f"{path}: not a readable CSV ({exc})") from None
         return _check_trials(df, str(path))
     if suffix == ".mcap":
         return trials_from_log(path)

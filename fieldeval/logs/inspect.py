@@ -11,8 +11,9 @@ from __future__ import annotations
 import math
 import tomllib
 import warnings
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 from ..errors import FieldevalError
 from ..inputs import read_input_text, require_regular_file

@@ -32,7 +32,7 @@ class McapLogWriter:
 
     def __init__(self, path: str | Path, chunk_size: int = 256 * 1024):
         self.path = Path(path)
-        self._file = open(self.path, "wb")
+        self._file = open(self.path, "wb")  # noqa: SIM115 - the writer owns it until close()
         self._writer = Ros2Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._schemas: dict[str, Any] = {}
         self._topic_types: dict[str, str] = {}
@@ -55,7 +55,7 @@ class McapLogWriter:
         self._writer.finish()
         self._file.close()
 
-    def __enter__(self) -> "McapLogWriter":
+    def __enter__(self) -> McapLogWriter:
         return self
 
     def __exit__(self, *exc) -> None:

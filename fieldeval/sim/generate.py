@@ -9,8 +9,8 @@ independent streams per subsystem, so the same arguments give the same file bit 
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 import cv2
 import numpy as np
@@ -28,7 +28,17 @@ from .render import apply_camera_effects, encode_jpeg, image_footprint, warp_gro
 from .rig import Rig, load_rig
 from .scenarios import CameraSpec, Scenario, get_scenario
 from .truth import frame_boxes, stains, valve_intervals
-from .vehicle import Motion, boom_y, boom_z, chassis_y, make_motion, nominal_camera, time_at_chassis_y, true_camera, wheel_positions_rad
+from .vehicle import (
+    Motion,
+    boom_y,
+    boom_z,
+    chassis_y,
+    make_motion,
+    nominal_camera,
+    time_at_chassis_y,
+    true_camera,
+    wheel_positions_rad,
+)
 
 T0_NS = rec.T0_NS
 _STREAMS = ("layout", "field", "motion", "lighting", "onboard", "decide", "hydraulics", "frames", "recording")
@@ -96,7 +106,7 @@ def _simulate(sc: Scenario, out: Path, seed: int, length_factor: float, cam: Cam
 
     poses = [true_camera(motion, rig, float(t)) for t in frame_t]
     boxes = []
-    for t, (R, C) in zip(frame_t, poses):
+    for _, (R, C) in zip(frame_t, poses):
         yc = C[1] - rig.camera_y_m
         boxes.append(frame_boxes(plants, K, R, C, W, H, (yc + fy0 - 0.3, yc + fy1 + 0.3)))
 

@@ -94,7 +94,7 @@ def cabbage(rng: np.random.Generator, diameter_px: float) -> tuple[np.ndarray, n
         wd = ln * rng.uniform(0.75, 0.95)
         col = _jitter_colour(rng, (62, 150, 78), 0.12)
         _draw_leaf(img, mask, rng, c, ln, wd, ang, col, (150, 215, 175), rim, -0.15, 0.06, 3)
-    for k in range(int(rng.integers(3, 6))):
+    for _ in range(int(rng.integers(3, 6))):
         ang = rng.uniform(0, 2 * math.pi)
         ln = r * rng.uniform(0.35, 0.55)
         col = _jitter_colour(rng, (95, 200, 160), 0.08)
@@ -147,7 +147,8 @@ def plastic_plant(rng: np.random.Generator, diameter_px: float) -> tuple[np.ndar
         cv2.fillPoly(img, [poly], _scaled(col, 0.6), lineType=cv2.LINE_8)
         cv2.fillPoly(mask, [poly], 255, lineType=cv2.LINE_8)
         inner = pts * np.array([0.96, 1.0]) + np.array([[0, 1.2], [0, 1.2], [0, -1.2], [0, -1.2]])  # inside the seam
-        ipoly = np.round(np.stack([cx + inner[:, 0] * c - inner[:, 1] * s, cy + inner[:, 0] * s + inner[:, 1] * c], 1)).astype(np.int32)
+        ipoly = np.round(np.stack([cx + inner[:, 0] * c - inner[:, 1] * s, cy + inner[:, 0] * s + inner[:, 1] * c], 1))
+        ipoly = ipoly.astype(np.int32)
         cv2.fillPoly(img, [ipoly], col, lineType=cv2.LINE_8)
         hl = np.array([[-la * 0.8, off - wb * 0.2], [la * 0.8, off - wb * 0.2]])
         hp = np.round(np.stack([cx + hl[:, 0] * c - hl[:, 1] * s, cy + hl[:, 0] * s + hl[:, 1] * c], 1)).astype(int)

@@ -10,8 +10,8 @@ from __future__ import annotations
 import heapq
 import json
 import os
+from collections.abc import Iterable, Iterator
 from pathlib import Path
-from typing import Iterable, Iterator
 
 from fieldeval.logs.writer import McapLogWriter, header
 
@@ -77,7 +77,7 @@ def write_log(out: str | Path, streams: Iterable[Iterator[Record]], metadata: di
         with McapLogWriter(tmp, chunk_size=chunk_size) as w:
             w.add_metadata("fieldeval", metadata)
             last = None
-            for log_ns, tie, topic, msgtype, msg in heapq.merge(*streams, key=lambda r: (r[0], r[1])):
+            for log_ns, _tie, topic, msgtype, msg in heapq.merge(*streams, key=lambda r: (r[0], r[1])):
                 if last is not None and log_ns < last:
                     raise AssertionError(f"log time went backwards on {topic}")
                 last = log_ns

@@ -27,7 +27,7 @@ class CameraSpec:
     fps: float
     jpeg_quality: int = 80
 
-    def resized(self, width_px: int | None, height_px: int | None, fps: float | None) -> "CameraSpec":
+    def resized(self, width_px: int | None, height_px: int | None, fps: float | None) -> CameraSpec:
         """Same field of view at another size (intrinsics scale with the image) or frame rate."""
         w = int(width_px or self.width_px)
         h = int(height_px or self.height_px)

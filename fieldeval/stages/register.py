@@ -1,12 +1,13 @@
 """register: one record per physical plant from the frames that saw it, and its nozzle.
 
 Detections are joined frame by frame to the plant already seen whose ground box they
-overlap most, or whose centre is nearest (below ``match_distance_m``), in the odometry frame. Each plant is assigned to the nozzle whose
-zone holds its centre (Nasir Fig 4: zone boundaries halfway between nozzles). The decision
-frame ("trigger") is the first untruncated observation whose near edge has crossed Zhou's
-reference line (the image row at ``trigger_line_frac`` of the image height from the top, so
-the line stays where it is on the ground whatever the image size); the extent used for timing is the median
-of the observations up to and including it, so the replay stays causal.
+overlap most, or whose centre is nearest (below ``match_distance_m``), in the odometry
+frame. Each plant is assigned to the nozzle whose zone holds its centre (Nasir Fig 4: zone
+boundaries halfway between nozzles). The decision frame ("trigger") is the first
+untruncated observation whose near edge has crossed Zhou's reference line (the image row at
+``trigger_line_frac`` of the image height from the top, so the line stays where it is on
+the ground whatever the image size); the extent used for timing is the median of the
+observations up to and including it, so the replay stays causal.
 """
 
 from __future__ import annotations
@@ -48,7 +49,8 @@ def associate(gd: pd.DataFrame, match_distance_m: float, min_overlap: float = 0.
             iy = np.clip(np.minimum(box[idx, None, 3], box[None, lb, 3]) - np.maximum(box[idx, None, 2], box[None, lb, 2]), 0, None)
             overlap = ix * iy / np.minimum(area[idx, None], area[None, lb])
             dist = np.hypot(centre[idx, None, 0] - centre[None, lb, 0], centre[idx, None, 1] - centre[None, lb, 1])
-            score = np.where(overlap >= min_overlap, 1.0 + overlap, np.where(dist < match_distance_m, 1.0 - dist / match_distance_m, 0.0))
+            near = np.where(dist < match_distance_m, 1.0 - dist / match_distance_m, 0.0)
+            score = np.where(overlap >= min_overlap, 1.0 + overlap, near)
             pairs = sorted(((-score[i, j], i, j) for i, j in zip(*np.nonzero(score > 0))))
             used_det, used_track = set(), set()
             for _, i, j in pairs:
