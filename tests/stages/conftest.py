@@ -9,9 +9,10 @@ from __future__ import annotations
 
 import pandas as pd
 import pytest
-from stage_tables import constant_speed_odometry, ground_detections, plants_table, zhou_schedule
 
 from fieldeval.sections import Schedule
+
+from .stage_tables import constant_speed_odometry, ground_detections, plants_table, zhou_schedule
 
 
 @pytest.fixture(name="zhou_schedule")

@@ -10,9 +10,10 @@ import pandas as pd
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from stage_tables import ground_detections
 
 from fieldeval.stages.register import _plant_record, associate, nozzle_for
+
+from .stage_tables import ground_detections
 
 
 def test_two_plants_keep_their_tracks_in_any_input_order(make_detections):

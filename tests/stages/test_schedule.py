@@ -12,10 +12,11 @@ import pandas as pd
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from stage_tables import constant_speed_odometry, plants_table, zhou_schedule
 
 from fieldeval.stages.localize import distance_at
 from fieldeval.stages.schedule import clip_to_span, delay_action_times, distance_trigger_times, merge_intervals
+
+from .stage_tables import constant_speed_odometry, plants_table, zhou_schedule
 
 NS = 1_000_000_000
 H = 0.30  # Zhou's nozzle height h (m)
