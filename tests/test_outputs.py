@@ -52,8 +52,10 @@ def raw_files(folder: Path) -> dict[str, bytes]:
 
 def results(folder: Path) -> dict:
     """What a run's results say: table bytes, metrics without ``performance``, manifest
-    without the command line; and the exact set of files."""
+    without the command line; and the exact set of files (less the run registry that
+    ``fieldeval run`` keeps in OUT: its rows carry the time a run started)."""
     files = raw_files(folder)
+    files.pop("runs.duckdb", None)
     metrics = json.loads(files.pop("metrics.json"))
     metrics.pop("performance")
     manifest = json.loads(files.pop("manifest.json"))

@@ -56,10 +56,10 @@ def test_cli_option_constants_equal_their_modules():
     """The sub-command modules copy a few choices and defaults so that building the parser
     imports no numpy or scipy; the copies must stay what the modules define."""
     pytest.importorskip("scipy")
-    from fieldeval.detection import cli as dcli
+    from fieldeval.commands import detection as dcli
+    from fieldeval.commands import spray as scli
     from fieldeval.detection import detectors
     from fieldeval.spray import canopy, droplets, dynamics, hits, metrics, sweep
-    from fieldeval.spray import cli as scli
 
     assert scli.PATTERNS == droplets.PATTERNS and scli.DRAG_LAWS == dynamics.DRAG_LAWS
     assert scli.CRITERIA == hits.CRITERIA and scli.DEFAULT_POINTS_PER_AREA == metrics.DEFAULT_POINTS_PER_AREA
