@@ -24,6 +24,7 @@ from typing import Any
 import jsonschema
 
 from .errors import FieldevalError
+from .inputs import require_regular_file
 from .resources import (  # noqa: F401 - the two resolvers are re-exported
     models_dir,
     pipelines_dir,
@@ -102,7 +103,12 @@ def validate_pipeline(cfg: dict, source: str = "<pipeline>", text: str = "") -> 
         loc = f"{source}:{line}" if line else source
         raise FieldevalError(f"{loc}: {_where(path)}: {value} is not a finite number "
                              "(TOML nan / inf are not allowed in a pipeline file)")
-    validator = jsonschema.Draft202012Validator(_schema())
+    _check(cfg, _schema(), source, text)
+
+
+def _check(cfg: dict, schema: dict, source: str, text: str) -> None:
+    """FieldevalError naming file, line and key for the first violation of ``schema``."""
+    validator = jsonschema.Draft202012Validator(schema)
     errors = sorted(validator.iter_errors(cfg), key=lambda e: (list(map(str, e.absolute_path)), e.message))
     if not errors:
         return
@@ -164,6 +170,21 @@ def apply_overrides(raw: dict[str, Any], items: tuple[tuple[str, Any], ...]) -> 
             raise FieldevalError(f"--set {dotted}: [{section}] is not a section")
         out[section][key] = value
     return out
+
+
+def load_topics(path: str | Path) -> dict[str, str]:
+    """Role -> topic from the ``[topics]`` table of a pipeline file, or of a file that holds
+    only ``[topics]`` (a topic map for ``fieldeval inspect``), checked against the same schema
+    as a whole pipeline's; roles it does not name keep the defaults."""
+    path = require_regular_file(path, "pipeline file")
+    text = _read_text(path, f"pipeline file {path}")
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise FieldevalError(f"{path}: not valid TOML: {exc}") from None
+    doc = {"topics": raw.get("topics", {})}
+    _check(doc, {"type": "object", "properties": {"topics": _schema()["properties"]["topics"]}}, str(path), text)
+    return {**DEFAULTS["topics"], **doc["topics"]}
 
 
 #: A pipeline or valve-fit file larger than this is not one (and is not read whole).

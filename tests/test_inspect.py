@@ -11,8 +11,8 @@ from logfactory import T0_NS, convert_log, make_tiny_log, write_mcap, write_tiny
 
 from fieldeval import cli
 from fieldeval.errors import FieldevalError
+from fieldeval.inspection import format_inspection, inspect_log, pipeline_topics
 from fieldeval.logs import open_log, roles
-from fieldeval.logs.inspect import format_inspection, inspect_log, pipeline_topics
 
 
 @pytest.fixture(scope="module")
@@ -140,7 +140,7 @@ def test_cli_text_json_and_errors(gap_log, tmp_path, monkeypatch, capsys):
     assert err == f"fieldeval inspect: error: log {tmp_path / 'missing.mcap'}: no such file or folder\n"
     (tmp_path / "bad.toml").write_text("[topics]\nfrmes = '/x'\n")
     assert _main(monkeypatch, ["inspect", str(gap_log.path), "--pipeline", str(tmp_path / "bad.toml")]) == 2
-    assert "[topics].frmes is not a role" in capsys.readouterr().err
+    assert "bad.toml:2: [topics].frmes: unknown key (allowed here: camera_info, frames," in capsys.readouterr().err
 
 
 def test_pipeline_topics_reads_the_shipped_pipelines():

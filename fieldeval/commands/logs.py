@@ -6,8 +6,8 @@ import argparse
 
 
 def _cmd_inspect(args: argparse.Namespace) -> int:
+    from ..inspection import format_inspection, inspect_log
     from ..io import dumps_json
-    from ..logs.inspect import format_inspection, inspect_log
 
     d = inspect_log(args.log, pipeline=args.pipeline)
     print(dumps_json(d) if args.json else format_inspection(d), end="")

@@ -9,43 +9,28 @@ Roles are checked against the ``[topics]`` of, in this order: the ``topics`` arg
 from __future__ import annotations
 
 import math
-import tomllib
 import warnings
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from ..errors import FieldevalError
-from ..inputs import read_input_text, require_regular_file
-from .reader import LogDamageWarning, iso_ns, open_log
-from .roles import DEFAULT_TOPICS, ROLE_TYPES, role_problem, topic_stats
+from .config import load_topics
+from .errors import FieldevalError
+from .logs.reader import LogDamageWarning, iso_ns, open_log
+from .logs.roles import DEFAULT_TOPICS, ROLE_TYPES, role_problem, topic_stats
+from .resources import shipped_pipeline
 
 
 def pipeline_topics(path: str | Path) -> dict[str, str]:
-    """The ``[topics]`` table of a pipeline file (roles it does not name keep the defaults)."""
-    p = require_regular_file(path, "pipeline file")
-    try:
-        doc = tomllib.loads(read_input_text(p, "pipeline file"))
-    except tomllib.TOMLDecodeError as exc:
-        raise FieldevalError(f"pipeline file {p}: not valid TOML ({exc})") from None
-    table = doc.get("topics", {})
-    if not isinstance(table, dict):
-        raise FieldevalError(f"pipeline file {p}: [topics] must be a table of role = \"topic\"")
-    unknown = sorted(set(table) - set(ROLE_TYPES))
-    if unknown:
-        raise FieldevalError(f"pipeline file {p}: [topics].{unknown[0]} is not a role; roles: "
-                             f"{', '.join(ROLE_TYPES)}")
-    for role, topic in table.items():
-        if not isinstance(topic, str) or not topic:
-            raise FieldevalError(f"pipeline file {p}: [topics].{role} must be a topic name string")
-    return {**DEFAULT_TOPICS, **table}
+    """The ``[topics]`` table of a pipeline file, or of a file holding only ``[topics]`` (a
+    topic map), read by :func:`fieldeval.config.load_topics`; roles it does not name keep the
+    defaults."""
+    return load_topics(path)
 
 
 def _roles_from_metadata(meta: Mapping[str, Mapping[str, str]], where: str) -> tuple[dict[str, str], str] | None:
     """Topics of the shipped pipeline the log's metadata names (by bare name only, as
     ``fieldeval run`` resolves it: the current folder never shadows it)."""
-    from ..resources import shipped_pipeline
-
     name = meta.get("fieldeval", {}).get("pipeline")
     if not name:
         return None
