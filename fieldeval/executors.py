@@ -103,20 +103,9 @@ def _run_local(tasks: Sequence[Task], jobs: int, on_done: Callable[[int, Result]
     else:
         ctx = multiprocessing.get_context("spawn")
     order = sorted(range(len(tasks)), key=lambda i: -_size(tasks[i].log))
-    results: list[Result | None] = [None] * len(tasks)
     with ProcessPoolExecutor(max_workers=min(jobs, len(tasks)), mp_context=ctx) as pool:
         futures = {pool.submit(_run_task, tasks[i]): i for i in order}
-        for fut in as_completed(futures):
-            i = futures[fut]
-            try:
-                res = fut.result()
-            except Exception as exc:  # the worker process died (killed, out of memory)
-                res = RunFailure(Path(tasks[i].log), Path(tasks[i].out),
-                                 f"worker process failed ({type(exc).__name__}: {exc})")
-            results[i] = res
-            if on_done:
-                on_done(i, res)
-    return results  # type: ignore[return-value]
+        return _gather(as_completed(futures), futures.__getitem__, tasks, on_done, "worker process failed")
 
 
 def _check_reachable(address: str) -> None:
@@ -167,14 +156,21 @@ def _submit(client, tasks: Sequence[Task], on_done: Callable[[int, Result], None
     futures = [client.submit(_run_task, t, key=f"fieldeval-run-{i}-{t.out}", pure=False, priority=sizes[i])
                for i, t in enumerate(tasks)]
     index = {f.key: i for i, f in enumerate(futures)}
+    return _gather(as_completed(futures), lambda fut: index[fut.key], tasks, on_done,
+                   "Dask task failed on the cluster")
+
+
+def _gather(finished, index_of: Callable[[Any], int], tasks: Sequence[Task],
+            on_done: Callable[[int, Result], None] | None, failed: str) -> list[Result]:
+    """Results of futures in task order, taken as they finish; a future that raised (its
+    worker died, or it could not be unpickled there) is that task's :class:`RunFailure`."""
     results: list[Result | None] = [None] * len(tasks)
-    for fut in as_completed(futures):
-        i = index[fut.key]
+    for fut in finished:
+        i = index_of(fut)
         try:
             res = fut.result()
-        except Exception as exc:  # the worker was lost, or the task could not be unpickled there
-            res = RunFailure(Path(tasks[i].log), Path(tasks[i].out),
-                             f"Dask task failed on the cluster ({type(exc).__name__}: {exc})")
+        except Exception as exc:
+            res = RunFailure(Path(tasks[i].log), Path(tasks[i].out), f"{failed} ({type(exc).__name__}: {exc})")
         results[i] = res
         if on_done:
             on_done(i, res)
