@@ -133,7 +133,8 @@ def run_log(log_path: str | Path, out_dir: str | Path, *, pipeline: str | None =
             "total_seconds": wall_s,
         },
     }
-    validate_metrics(to_jsonable(metrics), f"{out_dir / 'metrics.json'} (about to be written)")
+    metrics = to_jsonable(metrics)   # once: the schema check and the file see the same document
+    validate_metrics(metrics, f"{out_dir / 'metrics.json'} (about to be written)")
     manifest = {
         "fieldeval_version": __version__,
         "command": " ".join(Path(a).name if i == 0 else a for i, a in enumerate(sys.argv)),

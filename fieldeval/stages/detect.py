@@ -22,25 +22,10 @@ import pandas as pd
 from tqdm import tqdm
 
 from .. import geometry
-from ..detection.exg import (  # noqa: F401 - re-exported for callers of the former home
-    Detector,
-    ToGround,
-    excess_green,
-    excess_green_signed,
-    exg_otsu_detector,
-    flat_ground,
-    merge_by_centre_distance,
-    vegetation_split,
-)
+from ..detection.exg import Detector, ToGround, exg_otsu_detector
 from ..errors import FieldevalError
 from ..logs import images, roles, signals
-from ..logs.decode import (
-    decode_frame,
-    decode_reduction_for,  # noqa: F401 - re-exported
-    frame_size,
-    is_oversized,
-    reduction_for_width,
-)
+from ..logs.decode import decode_frame, frame_size, is_oversized, reduction_for_width
 from ..sections import Detect, Pipeline
 from .graph import Output, Table, stage
 
@@ -85,7 +70,7 @@ def detector_ground(cfg: Pipeline, camera_info: dict | None, reduction: int) -> 
 def make_detector(params: Detect, scale: float = 1.0, to_ground: ToGround | None = None) -> Detector:
     """The detector named by ``[detect].detector``; pixel thresholds are given at full
     resolution and scaled by ``scale`` (decode reduction). ``exg-otsu`` needs ``to_ground``
-    (:func:`ground_model`, or :func:`flat_ground` for an image without a camera model);
+    (:func:`ground_model`, or :func:`fieldeval.detection.exg.flat_ground` for an image without a camera model);
     ``exg-improved`` converts its built-in sizes to the ground scale of ``to_ground`` if given."""
     if params.detector == "exg-otsu":
         if to_ground is None:
