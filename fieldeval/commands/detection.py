@@ -49,6 +49,14 @@ def add_subcommands(subparsers) -> None:
     t.add_argument("--domain", choices=["auto", "sim", "real"], default="auto",
                    help="what the training images are, recorded in the model file (default auto: 'sim' when "
                         "all data are logs with ground-truth boxes, i.e. the simulator's, else 'real')")
+    t.add_argument("--cv-folds", type=int, default=0, metavar="K",
+                   help="first train K models on K whole-scene folds, pick the confidence and NMS IoU that maximize "
+                        "F1 over their pooled held-out predictions, then train on all images (no validation split) "
+                        "and store that operating point and the figures per fold in the model (default 0: one "
+                        "validation split picks the confidence)")
+    t.add_argument("--augment", default="", metavar="KEY=V,...",
+                   help="augmentation settings (fieldeval/detection/augment.py::AugmentConfig), e.g. "
+                        "white_balance=0.15,blur=0.3,perspective=0.05")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(func=cmd_train)
 
@@ -104,26 +112,66 @@ def _load(data: list[str], classes: list[str] | None, every: int):
     return load_data(data, classes=classes, every=every)
 
 
+def augment_settings(text: str):
+    """``"white_balance=0.15,scale=0.5:1.8"`` -> an AugmentConfig (``a:b`` for ranges);
+    FieldevalError naming an unknown key or a bad value."""
+    from dataclasses import fields
+
+    from ..detection.augment import AugmentConfig
+
+    known = {f.name: f for f in fields(AugmentConfig)}
+    values = {}
+    for item in filter(None, (t.strip() for t in text.split(","))):
+        key, _, value = item.partition("=")
+        if key not in known:
+            raise FieldevalError(f"--augment: unknown setting {key!r}; known: {', '.join(known)}")
+        try:
+            parts = tuple(float(v) for v in value.split(":"))
+        except ValueError:
+            raise FieldevalError(f"--augment: {key}={value!r} is not a number (or a:b range)") from None
+        tuple_field = isinstance(getattr(AugmentConfig(), key), tuple)
+        if len(parts) != (2 if tuple_field else 1):
+            raise FieldevalError(f"--augment: {key} takes {'a range a:b' if tuple_field else 'one number'}")
+        values[key] = parts if tuple_field else parts[0]
+    return AugmentConfig(**values)
+
+
 def cmd_train(args: argparse.Namespace) -> int:
+    from ..detection.crossval import train_cross_validated
     from ..detection.train import TrainConfig, train
 
     if args.minutes <= 0 or args.epochs <= 0:
         raise FieldevalError("--minutes and --epochs must be positive")
     if not 0.0 <= args.val_fraction < 1.0:
         raise FieldevalError(f"--val-fraction must be in [0, 1), got {args.val_fraction}")
+    if args.cv_folds == 1 or args.cv_folds < 0:
+        raise FieldevalError(f"--cv-folds must be 0 (off) or at least 2, got {args.cv_folds}")
+    augment = augment_settings(args.augment)
     samples, classes = _load(args.data, _classes(args.classes), args.every)
     cfg = TrainConfig(input_size_px=args.input_size, epochs=args.epochs, minutes=args.minutes,
                       batch_size=args.batch_size, val_fraction=args.val_fraction, seed=args.seed,
-                      threads=args.threads, patience_epochs=args.patience, init_from=args.init or "")
+                      threads=args.threads, patience_epochs=args.patience, init_from=args.init or "",
+                      augment=augment)
     domain = None if args.domain == "auto" else args.domain
-    header = train(samples, classes, args.out, cfg, data_label=" ".join(args.data), progress=not args.quiet,
-                   domain=domain)
+    common = {"data_label": " ".join(args.data), "progress": not args.quiet, "domain": domain}
+    if args.cv_folds:
+        header = train_cross_validated(samples, classes, args.out, cfg, folds=args.cv_folds, **common,
+                                       log=lambda m: print(m, file=sys.stderr, flush=True))
+    else:
+        header = train(samples, classes, args.out, cfg, **common)
     tr = header["training"]
+    cv = header.get("cross_validation")
+    if cv:
+        fig = cv["pooled"]
+        per_fold = ", ".join(format(f["f1"], ".3f") for f in cv["per_fold"])
+        quality = (f"pooled held-out F1 {fig['f1']:.3f}, mAP@50 {fig['map50']:.3f} over {cv['folds']} whole-scene "
+                   f"folds (F1 per fold {per_fold})")
+    else:
+        quality = (f"validation mAP@50 {tr['val_map50']:.3f}, F1 {tr['val_f1']:.3f} on {tr['validation_images']} "
+                   f"images ({tr['validation']})")
     print(f"{args.out}: classes {', '.join(header['classes'])}, input {header['input_size_px']} px, "
-          f"domain {header['domain']}, confidence {header['confidence']:.3f}; validation mAP@50 "
-          f"{tr['val_map50']:.3f}, F1 {tr['val_f1']:.3f} on {tr['validation_images']} images "
-          f"({tr['validation']}); stopped: {tr['stop']}, after {tr['epochs_run']} epochs in "
-          f"{tr['train_seconds'] / 60:.1f} min")
+          f"domain {header['domain']}, confidence {header['confidence']:.3f}, NMS IoU {header['nms_iou']}; {quality}; "
+          f"stopped: {tr['stop']}, after {tr['epochs_run']} epochs in {tr['train_seconds'] / 60:.1f} min")
     return 0
 
 

@@ -1,6 +1,8 @@
 """Training augmentations for field images: mosaic, scale/translate, flips, 90-degree
-turns, HSV jitter (YOLOv5's gains), cast shadows. Every draw comes from the ``numpy.random.Generator``
-passed in, so a seed fixes the whole stream.
+turns, HSV jitter (YOLOv5's gains), cast shadows, and for new fields (off by default)
+white-balance gains, blur and a perspective tilt. Every draw comes from the
+``numpy.random.Generator`` passed in, so a seed fixes the whole stream; an augmentation
+that is off draws nothing (streams of older settings are unchanged).
 
 Images of a downward camera have no "up": horizontal and vertical flips and quarter turns
 are all views the camera could take. Boxes are pixel-edge ``x_min, y_min, x_max, y_max``.
@@ -31,6 +33,10 @@ class AugmentConfig:
     shadow_gain: tuple[float, float] = (0.35, 0.75)
     min_visible: float = 0.15      # a clipped box is kept if this much of its area is still in view
     min_side_px: float = 3.0
+    white_balance: float = 0.0     # per-channel gains in [1 - wb, 1 + wb]: another camera, another sky
+    blur: float = 0.0              # probability of a Gaussian blur, sigma in blur_sigma_px (motion, focus)
+    blur_sigma_px: tuple[float, float] = (0.5, 1.5)
+    perspective: float = 0.0       # corner shift of a random homography, fraction of the input size (camera tilt)
 
 
 def _keep(boxes: np.ndarray, clipped: np.ndarray, cfg: AugmentConfig) -> np.ndarray:
@@ -101,6 +107,30 @@ def cast_shadow(img: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) -
     return np.clip(img.astype(np.float32) * gain[..., None], 0, 255).astype(np.uint8)
 
 
+def white_balance(img: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) -> np.ndarray:
+    """Scale B, G, R by independent gains in ``[1 - wb, 1 + wb]`` (lookup tables)."""
+    x = np.arange(256, dtype=np.float64)
+    gains = rng.uniform(1 - cfg.white_balance, 1 + cfg.white_balance, 3)
+    return cv2.merge([cv2.LUT(c, np.clip(x * g, 0, 255).astype(np.uint8)) for c, g in zip(cv2.split(img), gains)])
+
+
+def tilt(img: np.ndarray, boxes: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig
+         ) -> tuple[np.ndarray, np.ndarray]:
+    """A random homography (each corner moved by up to ``perspective`` x size): the view of
+    a tilted camera. Boxes become the bounding boxes of their warped corners (unclipped)."""
+    h, w = img.shape[:2]
+    src = np.float32([[0, 0], [w, 0], [w, h], [0, h]])
+    dst = (src + rng.uniform(-1, 1, (4, 2)) * cfg.perspective * np.float32([w, h])).astype(np.float32)
+    m = cv2.getPerspectiveTransform(src, dst)
+    out = cv2.warpPerspective(img, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                              borderValue=(PAD_VALUE,) * 3)
+    if len(boxes) == 0:
+        return out, boxes
+    corners = boxes[:, [0, 1, 2, 1, 2, 3, 0, 3]].reshape(-1, 4, 2).astype(np.float32)
+    warped = cv2.perspectiveTransform(corners.reshape(-1, 1, 2), m).reshape(-1, 4, 2)
+    return out, np.column_stack([warped.min(1), warped.max(1)]).astype(np.float64)
+
+
 def augment(pool: list, index: int, size: int, rng: np.random.Generator,
             cfg: AugmentConfig = AugmentConfig()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One training image ``(size x size BGR, boxes (n, 4), classes (n,))`` from sample
@@ -131,7 +161,16 @@ def augment(pool: list, index: int, size: int, rng: np.random.Generator,
         clipped = np.clip(pb, 0, size)
         keep = _keep(pb, clipped, cfg)
         boxes, classes = clipped[keep], s.classes[keep]
+    if cfg.perspective > 0:
+        out, warped = tilt(out, boxes.reshape(-1, 4), rng, cfg)
+        clipped = np.clip(warped, 0, size)
+        keep = _keep(warped, clipped, cfg)
+        boxes, classes = clipped[keep], classes[keep]
     out = hsv_jitter(out, rng, cfg)
+    if cfg.white_balance > 0:
+        out = white_balance(out, rng, cfg)
     if rng.random() < cfg.shadow:
         out = cast_shadow(out, rng, cfg)
+    if cfg.blur > 0 and rng.random() < cfg.blur:
+        out = cv2.GaussianBlur(out, (0, 0), rng.uniform(*cfg.blur_sigma_px))
     return out, boxes.reshape(-1, 4), classes.astype(np.int64)

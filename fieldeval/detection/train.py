@@ -146,11 +146,13 @@ def data_domain(samples: list[Sample]) -> str:
 
 def train(samples: list[Sample], classes: list[str], out_path: str | Path, cfg: TrainConfig | None = None, *,
           val_samples: list[Sample] | None = None, data_label: str = "", progress: bool = True,
-          log=None, domain: str | None = None) -> dict:
+          log=None, domain: str | None = None, cross_validation: dict | None = None) -> dict:
     """Train, keep the best EMA weights by validation mAP@50, pick the confidence that
     maximizes validation F1, write the model file; returns its header. ``domain`` (``sim``
     / ``real``, recorded in the header) defaults to :func:`data_domain` of ``samples``; ``cfg``
-    to ``TrainConfig()``.
+    to ``TrainConfig()``. With ``cross_validation`` (:func:`.crossval.cross_validate`'s record)
+    every sample trains, nothing is validated, the last EMA weights are kept, and the header
+    takes that record's operating point (confidence, NMS IoU) and figures.
 
     Torch's generator is seeded with ``cfg.seed`` and ``cfg.threads`` threads are used inside
     a scope (:func:`.torch_state.seeded_torch`): the caller's torch random state, thread count
@@ -159,18 +161,22 @@ def train(samples: list[Sample], classes: list[str], out_path: str | Path, cfg: 
     cfg = TrainConfig() if cfg is None else cfg
     with seeded_torch(cfg.seed, cfg.threads):
         return _train(samples, classes, out_path, cfg, val_samples=val_samples, data_label=data_label,
-                      progress=progress, log=log, domain=domain)
+                      progress=progress, log=log, domain=domain, cv=cross_validation)
 
 
 def _train(samples: list[Sample], classes: list[str], out_path: str | Path, cfg: TrainConfig, *,
-           val_samples: list[Sample] | None, data_label: str, progress: bool, log, domain: str | None) -> dict:
+           val_samples: list[Sample] | None, data_label: str, progress: bool, log, domain: str | None,
+           cv: dict | None) -> dict:
     """:func:`train`'s body, run inside its seeded scope."""
     from .checkpoint import half_rounded, save_checkpoint
     from .metrics import best_f1_confidence
 
     domain = _checked_domain(samples, cfg, domain)
     rng = np.random.default_rng(cfg.seed)
-    train_set, val_set, how = _train_and_validation(samples, val_samples, cfg)
+    if cv is None:
+        train_set, val_set, how = _train_and_validation(samples, val_samples, cfg)
+    else:
+        train_set, val_set, how = samples, [], f"none (operating point from {cv['folds']}-fold scene cross-validation)"
     say = log or (lambda m: print(m, file=sys.stderr, flush=True))
     say(f"train: {_describe(summary(train_set))}; validation ({how}): {_describe(summary(val_set))}")
     model, init_note = _new_model(train_set, classes, cfg, say)
@@ -179,26 +185,37 @@ def _train(samples: list[Sample], classes: list[str], out_path: str | Path, cfg:
     best_state = half_rounded(fit["best_state"])          # the weights as the file will hold them
     ema = fit["ema"]
     ema.load_state_dict(best_state)
-    dets = predict(ema, val_set, cfg.input_size_px, nms_iou=cfg.nms_iou)
-    conf, f1 = best_f1_confidence(val_set, dets, n_classes=len(classes), floor=0.001)
+    if cv is None:
+        dets = predict(ema, val_set, cfg.input_size_px, nms_iou=cfg.nms_iou)
+        conf, f1 = best_f1_confidence(val_set, dets, n_classes=len(classes), floor=0.001)
+        nms_iou = cfg.nms_iou
+    else:
+        conf, nms_iou, f1 = cv["operating_point"]["confidence"], cv["operating_point"]["nms_iou"], cv["pooled"]["f1"]
     header = {
         "arch": model.arch, "classes": list(classes), "input_size_px": cfg.input_size_px, "confidence": round(conf, 6),
-        "nms_iou": cfg.nms_iou, "domain": domain,
+        "nms_iou": nms_iou, "domain": domain,
         "training": {
             "data": data_label, "init_from": init_note, "seed": cfg.seed, "threads": cfg.threads,
             "epochs_run": epochs_run,
             "best_epoch": best["epoch"] + 1, "stop": stop_reason, "train_images": len(train_set),
-            "validation_images": len(val_set), "validation": how, "val_map50": best["map50"],
-            "val_map50_95": best["map50_95"], "val_f1": f1, "train_seconds": round(fit["seconds"], 1),
+            "validation_images": len(val_set), "validation": how,
+            "val_map50": best["map50"] if val_set else None, "val_map50_95": best["map50_95"] if val_set else None,
+            "val_f1": f1 if val_set else None, "train_seconds": round(fit["seconds"], 1),
             "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items() if k != "augment"},
             "history_epoch_loss_map50_map50_95": fit["history"],
             "augment": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg.augment).items()},
         },
     }
+    if cv is not None:
+        header["cross_validation"] = cv
     save_checkpoint(out_path, best_state, header)
-    say(f"train: stopped after {epochs_run} epochs ({stop_reason}) in {fit['seconds'] / 60:.1f} min; "
-        f"best epoch {best['epoch'] + 1}: "
-        f"val mAP@50 {best['map50']:.3f}, mAP@50:95 {best['map50_95']:.3f}, F1 {f1:.3f} at confidence {conf:.3f}")
+    if cv is None:
+        say(f"train: stopped after {epochs_run} epochs ({stop_reason}) in {fit['seconds'] / 60:.1f} min; "
+            f"best epoch {best['epoch'] + 1}: val mAP@50 {best['map50']:.3f}, mAP@50:95 {best['map50_95']:.3f}, "
+            f"F1 {f1:.3f} at confidence {conf:.3f}")
+    else:
+        say(f"train: {epochs_run} epochs on all {len(train_set)} images in {fit['seconds'] / 60:.1f} min; "
+            f"cross-validated F1 {f1:.3f} at confidence {conf:.3f}, NMS IoU {nms_iou}")
     return header
 
 
@@ -324,11 +341,15 @@ def _fit(model, train_set: list[Sample], val_set: list[Sample], n_classes: int, 
             if bar:
                 bar.update(1)
                 bar.set_postfix(loss=f"{float(loss.detach()):.3f}", map50=f"{max(best['map50'], 0):.3f}", refresh=False)
-        m = coco_map(val_set, predict(ema, val_set, cfg.input_size_px, nms_iou=cfg.nms_iou), n_classes=n_classes)
-        history.append([epoch + 1, round(float(loss.detach()), 4), round(m["map50"], 4), round(m["map50_95"], 4)])
-        if (m["map50"], m["map50_95"]) > (best["map50"], best["map50_95"]):
-            best = {**m, "epoch": epoch}
-            best_state = copy.deepcopy(ema.state_dict())
+        if val_set:
+            m = coco_map(val_set, predict(ema, val_set, cfg.input_size_px, nms_iou=cfg.nms_iou), n_classes=n_classes)
+            history.append([epoch + 1, round(float(loss.detach()), 4), round(m["map50"], 4), round(m["map50_95"], 4)])
+            if (m["map50"], m["map50_95"]) > (best["map50"], best["map50_95"]):
+                best = {**m, "epoch": epoch}
+                best_state = copy.deepcopy(ema.state_dict())
+        else:                            # nothing to validate on: the schedule decides, the last weights are kept
+            history.append([epoch + 1, round(float(loss.detach()), 4)])
+            best["epoch"] = epoch
         if epoch - best["epoch"] >= cfg.patience_epochs:
             stop_reason = f"early stop (no better validation mAP@50 for {cfg.patience_epochs} epochs)"
             break
@@ -337,5 +358,7 @@ def _fit(model, train_set: list[Sample], val_set: list[Sample], n_classes: int, 
             break
     if bar:
         bar.close()
+    if not val_set:
+        best_state = copy.deepcopy(ema.state_dict())
     return {"best": best, "best_state": best_state, "ema": ema, "history": history, "epochs_run": epoch + 1,
             "stop": stop_reason, "seconds": time.perf_counter() - t0}

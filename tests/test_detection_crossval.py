@@ -1,0 +1,116 @@
+"""Whole-scene cross-validation, the pooled operating point, and the augmentations for new fields."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+from test_detection_model import SMALL, synthetic
+
+from fieldeval.commands.detection import augment_settings
+from fieldeval.detection.augment import AugmentConfig, augment, tilt, white_balance
+from fieldeval.detection.checkpoint import load_checkpoint
+from fieldeval.detection.crossval import NMS_IOUS, operating_point, scene_folds, train_cross_validated
+from fieldeval.detection.data import Sample
+from fieldeval.detection.infer import GridCnnDetector
+from fieldeval.detection.train import TrainConfig
+from fieldeval.errors import FieldevalError
+
+
+def _one_box(name: str) -> Sample:
+    return Sample(name, None, np.array([[10.0, 10, 30, 30]]), np.zeros(1, np.int64), np.zeros(1, bool), 64, 64)
+
+
+def test_operating_point_by_hand():
+    """Two images, one plant each. At NMS 0.45 image 0 also keeps a duplicate (score 0.8):
+    thresholds 0.9 / 0.8 / 0.6 give F1 2/3, 1/2, 4/5. At NMS 0.3 the duplicate is gone:
+    F1 1 at 0.6, the best pair."""
+    s = [_one_box("a"), _one_box("b")]
+    tp = [10, 10, 30, 30]
+    dup = [40, 40, 60, 60]
+    with_dup = [np.array([[*tp, 0.9, 0], [*dup, 0.8, 0]]), np.array([[*tp, 0.6, 0]])]
+    clean = [np.array([[*tp, 0.9, 0]]), np.array([[*tp, 0.6, 0]])]
+    op = operating_point(s, {0.45: with_dup, 0.3: clean, 0.6: with_dup})
+    assert op == {"confidence": 0.6, "nms_iou": 0.3, "f1": 1.0}
+    op = operating_point(s, {t: with_dup for t in NMS_IOUS})     # a tie keeps the default NMS IoU
+    assert op == {"confidence": 0.6, "nms_iou": 0.45, "f1": 0.8}
+
+
+def test_folds_need_as_many_scenes_as_folds():
+    s = synthetic(4, 0)
+    for x in s:
+        x.group = "one-log"
+    with pytest.raises(FieldevalError, match="needs at least 3 scenes.*found 1"):
+        scene_folds(s, 3, 0)
+
+
+def test_cross_validated_model_carries_the_pooled_operating_point(tmp_path):
+    samples = synthetic(12, 3)
+    for i, s in enumerate(samples):
+        s.group = "abc"[i % 3]
+    cfg = TrainConfig(input_size_px=64, epochs=2, batch_size=4, seed=0, threads=1, warmup_epochs=0.5,
+                      close_mosaic_epochs=0, patience_epochs=100, **SMALL)
+    header = train_cross_validated(samples, ["plant"], tmp_path / "m.pt", cfg, folds=3, progress=False,
+                                   log=lambda m: None)
+    cv = header["cross_validation"]
+    op = cv["operating_point"]
+    assert (header["confidence"], header["nms_iou"]) == (op["confidence"], op["nms_iou"])
+    # every image held out exactly once, each fold a whole scene
+    names = [n for f in cv["per_fold"] for n in f["names"]]
+    assert sorted(names) == sorted(s.name for s in samples)
+    by_name = {s.name: s.group for s in samples}
+    assert all(len({by_name[n] for n in f["names"]}) == 1 for f in cv["per_fold"])
+    # the pool is the sum of the folds (P/R/F1 from the summed counts, Nasir Eq 12-14)
+    tp, fp, fn = (sum(f[k] for f in cv["per_fold"]) for k in ("tp", "fp", "fn"))
+    assert tp + fn == sum(len(s.boxes_px) for s in samples)
+    assert (cv["pooled"]["tp"], cv["pooled"]["fp"], cv["pooled"]["fn"]) == (tp, fp, fn)
+    assert cv["pooled"]["f1"] == pytest.approx(2 * tp / max(2 * tp + fp + fn, 1), abs=1e-4)
+    # the final model saw every image, validated on none; the file reads back with that point
+    tr = header["training"]
+    assert tr["train_images"] == 12 and tr["validation_images"] == 0 and tr["val_map50"] is None
+    file_header, _ = load_checkpoint(tmp_path / "m.pt")
+    assert file_header["cross_validation"]["pooled"] == cv["pooled"]
+    det = GridCnnDetector(tmp_path / "m.pt")
+    assert (det.confidence, det.nms_iou) == (op["confidence"], op["nms_iou"])
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_tilt_moves_the_box_with_the_plant(seed):
+    img = np.full((160, 160, 3), 114, np.uint8)
+    cv2.rectangle(img, (40, 50), (99, 89), (20, 200, 20), -1)          # pixel edges 40..100, 50..90
+    out, boxes = tilt(img, np.array([[40.0, 50, 100, 90]]), np.random.default_rng(seed),
+                      AugmentConfig(perspective=0.08))
+    ys, xs = np.nonzero((out[..., 1] > 120) & (out[..., 0] < 80))
+    assert np.abs(boxes[0] - [xs.min(), ys.min(), xs.max() + 1, ys.max() + 1]).max() <= 1.5
+
+
+def test_white_balance_gains_stay_in_range():
+    img = np.full((8, 8, 3), 100, np.uint8)
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        out = white_balance(img, rng, AugmentConfig(white_balance=0.2))
+        assert ((out >= 79) & (out <= 121)).all()
+        assert len(np.unique(out.reshape(-1, 3), axis=0)) == 1        # one gain per channel
+
+
+def test_augmentations_that_are_off_draw_nothing():
+    """Off (the defaults) the new augmentations leave the random stream of older settings as it was."""
+    s = synthetic(4, 1)
+    a, b = np.random.default_rng(7), np.random.default_rng(7)
+    augment(s, 0, 64, a, AugmentConfig())
+    augment(s, 0, 64, b, AugmentConfig(white_balance=0.0, blur=0.0, perspective=0.0))
+    assert a.random() == b.random()
+    on = AugmentConfig(white_balance=0.1, blur=1.0, perspective=0.05)
+    img, boxes, _ = augment(s, 0, 64, np.random.default_rng(7), on)
+    assert img.shape == (64, 64, 3) and ((boxes >= 0) & (boxes <= 64)).all()
+
+
+def test_augment_settings_from_the_command_line():
+    cfg = augment_settings("white_balance=0.15, scale=0.6:1.4,blur=0.3")
+    assert (cfg.white_balance, cfg.scale, cfg.blur) == (0.15, (0.6, 1.4), 0.3)
+    with pytest.raises(FieldevalError, match="unknown setting 'whitebalance'"):
+        augment_settings("whitebalance=0.1")
+    with pytest.raises(FieldevalError, match="scale takes a range"):
+        augment_settings("scale=0.5")
+    with pytest.raises(FieldevalError, match="not a number"):
+        augment_settings("blur=lots")
