@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import difflib
 import importlib
+import os
 import sys
 import traceback
 
@@ -105,7 +106,14 @@ def _unknown_option_error(p: argparse.ArgumentParser, extras: list[str]) -> None
     p.error("unrecognized arguments: " + " ".join(extras) + ("; " + "; ".join(hints) if hints else ""))
 
 
+#: Arrow's allocator for this process (unless the environment names one): Arrow's default,
+#: mimalloc, keeps what the stages' Parquet encoding freed, so a 16x longer log ended 60 MiB
+#: higher; with the system allocator that memory goes back (docs/performance.md).
+ARROW_MEMORY_POOL = "system"
+
+
 def main(argv: list[str] | None = None) -> int:
+    os.environ.setdefault("ARROW_DEFAULT_MEMORY_POOL", ARROW_MEMORY_POOL)   # read when pyarrow is first imported
     parser = build_parser()
     args, extras = parser.parse_known_args(argv)
     if extras:                                 # argparse would print the top-level usage

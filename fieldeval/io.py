@@ -68,11 +68,17 @@ def atomic_write_text(path: str | Path, text: str) -> Path:
 
 
 def to_jsonable(obj: Any) -> Any:
-    """numpy scalars/arrays -> Python; NaN/inf -> None (JSON has no NaN); tuples -> lists."""
+    """numpy scalars/arrays -> Python; NaN/inf -> None (JSON has no NaN); tuples -> lists.
+    Dicts and lists that need no change come back as they are (not copied): a document
+    that is JSON-able already costs no second copy of itself."""
     if isinstance(obj, dict):
-        return {str(k): to_jsonable(v) for k, v in obj.items()}
+        new = {str(k): to_jsonable(v) for k, v in obj.items()}
+        same = type(obj) is dict and all(type(k) is str for k in obj) and all(
+            a is b for a, b in zip(obj.values(), new.values()))
+        return obj if same else new
     if isinstance(obj, (list, tuple)):
-        return [to_jsonable(v) for v in obj]
+        items = [to_jsonable(v) for v in obj]
+        return obj if type(obj) is list and all(a is b for a, b in zip(obj, items)) else items
     if isinstance(obj, np.ndarray):
         return [to_jsonable(v) for v in obj.tolist()]
     if isinstance(obj, (np.bool_, bool)):
@@ -90,8 +96,24 @@ def dumps_json(obj: Any) -> str:
     return json.dumps(to_jsonable(obj), sort_keys=True, indent=2, allow_nan=False) + "\n"
 
 
+def json_bytes(obj: Any, *, batch: int = 8192) -> bytes:
+    """``dumps_json(obj)`` as UTF-8, joined in batches: the encoder's many small pieces (an
+    indented encoder yields one per token) are never all alive at once, so a large document
+    (a long log's metrics) costs its own size in memory, not ten times that."""
+    pieces: list[str] = []
+    out = bytearray()
+    for piece in json.JSONEncoder(sort_keys=True, indent=2, allow_nan=False).iterencode(to_jsonable(obj)):
+        pieces.append(piece)
+        if len(pieces) >= batch:
+            out += "".join(pieces).encode("utf-8")
+            pieces.clear()
+    pieces.append("\n")
+    out += "".join(pieces).encode("utf-8")
+    return bytes(out)
+
+
 def write_json(path: str | Path, obj: Any) -> Path:
-    return atomic_write_text(path, dumps_json(obj))
+    return atomic_write_bytes(path, json_bytes(obj))
 
 
 def parquet_bytes(df) -> bytes:

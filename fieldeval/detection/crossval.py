@@ -79,7 +79,7 @@ def operating_point(samples: list[Sample], dets_by_nms: dict[float, list[np.ndar
 
 
 def cross_validate(samples: list[Sample], classes: list[str], cfg: TrainConfig, *, folds: int = 3,
-                   work_dir: str | Path | None = None, log=None) -> dict:
+                   work_dir: str | Path | None = None, progress: bool = False, log=None) -> dict:
     """Train one model per fold on the other folds (``cfg``, its own validation split again
     whole scenes), predict the held-out fold, pool, choose :func:`operating_point`, and score
     each fold and the pool at it. The record that goes into the final model's header."""
@@ -94,7 +94,7 @@ def cross_validate(samples: list[Sample], classes: list[str], cfg: TrainConfig, 
             te = [s for s, f in zip(samples, fold) if f == k]
             say(f"cross-validation: fold {k + 1}/{folds}: training on {len(tr)} images, holding out {len(te)}")
             path = Path(tmp) / f"fold{k}.pt"
-            header = train(tr, classes, path, cfg, progress=False, log=say)
+            header = train(tr, classes, path, cfg, progress=progress, log=say)
             dets = _held_out(path, te, cfg.threads)
             pooled_samples += te
             for t in NMS_IOUS:
@@ -121,7 +121,7 @@ def train_cross_validated(samples: list[Sample], classes: list[str], out_path: s
     """:func:`cross_validate`, then train on every sample (no validation split: the
     schedule runs to its end) and write the model with the pooled operating point and the
     cross-validated figures in its header; returns the header."""
-    cv = cross_validate(samples, classes, cfg, folds=folds, log=log)
+    cv = cross_validate(samples, classes, cfg, folds=folds, progress=progress, log=log)
     final = replace(cfg, val_fraction=0.0)
     return train(samples, classes, out_path, final, data_label=data_label, progress=progress, log=log,
                  domain=domain, cross_validation=cv)
