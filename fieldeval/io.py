@@ -71,14 +71,19 @@ def to_jsonable(obj: Any) -> Any:
     """numpy scalars/arrays -> Python; NaN/inf -> None (JSON has no NaN); tuples -> lists.
     Dicts and lists that need no change come back as they are (not copied): a document
     that is JSON-able already costs no second copy of itself."""
+    t = type(obj)
+    if t is float:                                   # the common leaves first: this walks whole documents
+        return obj if math.isfinite(obj) else None
+    if t is str or t is int or t is bool or obj is None:
+        return obj
     if isinstance(obj, dict):
         new = {str(k): to_jsonable(v) for k, v in obj.items()}
-        same = type(obj) is dict and all(type(k) is str for k in obj) and all(
+        same = t is dict and all(type(k) is str for k in obj) and all(
             a is b for a, b in zip(obj.values(), new.values()))
         return obj if same else new
     if isinstance(obj, (list, tuple)):
         items = [to_jsonable(v) for v in obj]
-        return obj if type(obj) is list and all(a is b for a, b in zip(obj, items)) else items
+        return obj if t is list and all(a is b for a, b in zip(obj, items)) else items
     if isinstance(obj, np.ndarray):
         return [to_jsonable(v) for v in obj.tolist()]
     if isinstance(obj, (np.bool_, bool)):
@@ -110,6 +115,13 @@ def json_bytes(obj: Any, *, batch: int = 8192) -> bytes:
     pieces.append("\n")
     out += "".join(pieces).encode("utf-8")
     return bytes(out)
+
+
+def compact_json_bytes(obj: Any) -> bytes:
+    """The same document as :func:`json_bytes` without whitespace, from the C encoder (an
+    indented document goes through json's Python encoder): for machine-read files such as
+    the stage cache; loads to equal values."""
+    return json.dumps(to_jsonable(obj), sort_keys=True, separators=(",", ":"), allow_nan=False).encode()
 
 
 def write_json(path: str | Path, obj: Any) -> Path:

@@ -33,7 +33,7 @@ from typing import Any
 
 import pandas as pd
 
-from .io import dumps_json, file_sha256, json_bytes, parquet_bytes, unique_name, write_new_file  # noqa: F401 - file_sha256 re-exported
+from .io import compact_json_bytes, dumps_json, file_sha256, parquet_bytes, unique_name, write_new_file  # noqa: F401 - file_sha256 re-exported
 from .sections import Pipeline
 from .stages.graph import Outputs, Stage, stage, topological  # noqa: F401 - re-exported
 
@@ -72,7 +72,7 @@ def _encode(outputs: Outputs) -> Encoded:
     """A stage's outputs as the exact bytes stored in the cache (and decoded for later stages,
     cache or not, so a cold run, a warm run and a run without cache see the same values)."""
     return {name: ("parquet", parquet_bytes(value)) if isinstance(value, pd.DataFrame)
-            else ("json", json_bytes(value)) for name, value in sorted(outputs.items())}
+            else ("json", compact_json_bytes(value)) for name, value in sorted(outputs.items())}
 
 
 def _decode(encoded: Encoded) -> Outputs:

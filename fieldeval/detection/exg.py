@@ -15,6 +15,7 @@ A detector is any callable ``image_bgr (H x W x 3 uint8) -> (n, 5) float array``
 from __future__ import annotations
 
 from collections.abc import Callable
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -58,9 +59,19 @@ class Split:
         return self.veg_mean - self.soil_mean
 
 
+def exg_histogram(exg: np.ndarray) -> np.ndarray:
+    """Counts of the integer ExG values -510..510 (1021 bins, float64). int16 images go
+    through OpenCV's histogram of ExG + 510 (exact: counts below 2^24 in float32)."""
+    exg = np.asarray(exg)
+    if exg.dtype == np.int16 and exg.size < 2 ** 24:
+        shifted = cv2.add(exg, 510, dtype=cv2.CV_16U)
+        return cv2.calcHist([shifted], [0], None, [1021], [0, 1021]).ravel().astype(np.float64)
+    return np.bincount(np.asarray(exg, np.int64).ravel() + 510, minlength=1021).astype(np.float64)
+
+
 def otsu_split(exg: np.ndarray) -> Split:
     """Otsu's threshold of integer ExG values (-510..510) maximising sigma_B^2 (Eq 2)."""
-    hist = np.bincount(np.asarray(exg, np.int64).ravel() + 510, minlength=1021).astype(np.float64)
+    hist = exg_histogram(exg)
     n = hist.sum()
     if n == 0:
         return Split(0.0, 0.0, 0.0, 0.0, 0.0)
@@ -217,7 +228,8 @@ def exg_otsu_detector(*, min_area_px: int, min_exg: float, min_contrast_exg: flo
                                  max_vegetation_fraction=max_vegetation_fraction)
         if split is None:
             return np.zeros((0, 5))
-        mask = (exg > max(split.threshold, min_exg)).astype(np.uint8)
+        # ExG is integer: ExG > t  <=>  ExG > floor(t); compared in int16, the bool mask viewed as 0/1 uint8
+        mask = np.greater(exg, np.int16(math.floor(max(split.threshold, min_exg)))).view(np.uint8)
         n, _, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8, ltype=cv2.CV_32S)
         st = stats[1:]
         st = st[st[:, cv2.CC_STAT_AREA] >= min_area_px]
