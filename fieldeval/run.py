@@ -31,7 +31,7 @@ from .outputs import output_cache_folder, replace_folder
 from .pipeline import run_stages
 from .resources import resolve_pipeline_path, shipped_pipeline
 from .sections import Pipeline
-from .stages import STAGES
+from .stages import STAGES, detect_workers
 
 PACKAGES = ["numpy", "pandas", "pyarrow", "opencv-python-headless", "mcap", "mcap-ros2-support", "rosbags", "scipy"]
 
@@ -97,12 +97,14 @@ class RunFailure:
 def run_log(log_path: str | Path, out_dir: str | Path, *, pipeline: str | None = None,
             cache_dir: str | Path | None = None, progress: Callable[[str, str], None] | None = None,
             salvage: bool = False, overrides: Mapping[str, Any] | None = None,
-            keep: Sequence[Path] = ()) -> RunOutcome:
+            keep: Sequence[Path] = (), frame_workers: int = 1) -> RunOutcome:
     """Replay and evaluate one log. A damaged log stops with one FieldevalError line before
     any stage runs (cached or not) unless ``salvage``: then only what survives is evaluated
     (``log.damage_report()``). ``overrides`` set pipeline keys (``{"schedule.margin_m": 0.02}``)
     over the file's; they are recorded in metrics.json and manifest.json. ``keep``: files or
-    folders inside ``out_dir`` that the new results must not replace (a run registry there)."""
+    folders inside ``out_dir`` that the new results must not replace (a run registry there).
+    ``frame_workers``: processes that decode and detect frames (:mod:`.stages.detect_workers`;
+    the results do not depend on it)."""
     log_path = Path(log_path)
     out_dir = Path(out_dir)
     cache = output_cache_folder(out_dir, cache_dir)  # OUT checked first: one line, before the replay
@@ -111,7 +113,8 @@ def run_log(log_path: str | Path, out_dir: str | Path, *, pipeline: str | None =
         pipe_path = pipeline_for_log(log, pipeline)
         cfg = load_pipeline(pipe_path, overrides)
         log_sha = file_sha256(log_path)
-        result = run_stages(STAGES, log=log, log_key=log_sha, cfg=cfg, cache_dir=cache, progress=progress)
+        with detect_workers.frame_workers(frame_workers):
+            result = run_stages(STAGES, log=log, log_key=log_sha, cfg=cfg, cache_dir=cache, progress=progress)
         log_format = log.format
     wall_s = time.perf_counter() - t_start
     n_frames = int(len(result.outputs["detect"]["frames"]))

@@ -25,10 +25,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     _check_pipeline_arg(args.pipeline)
     outs = output_dirs(logs, Path(args.out))
     registry = Path(args.registry) if args.registry else Path(args.out) / "runs.duckdb"
+    if args.jobs < 1:
+        raise FieldevalError(f"-j/--jobs must be at least 1, got {args.jobs}")
     if len(logs) == 1 and not args.scheduler:  # one log: errors propagate as one line, per-stage progress
         run = run_log(logs[0], outs[0], pipeline=args.pipeline, cache_dir=args.cache,
                       progress=None if args.quiet else _progress(logs[0].name), salvage=args.salvage,
-                      keep=[registry, registry.with_name(registry.name + ".wal")])
+                      keep=[registry, registry.with_name(registry.name + ".wal")], frame_workers=args.jobs)
         print(f"fieldeval run: {logs[0]} -> {outs[0]}/metrics.json, {run.pipeline_line()}", file=sys.stderr)
         (run_id,) = record_runs([run], registry)
         print(f"fieldeval run: registry {registry} (run {run_id})", file=sys.stderr)
@@ -128,7 +130,9 @@ def add_subcommands(sub) -> None:
     p.add_argument("--out", default="out", help="output folder (default: %(default)s)")
     p.add_argument("--cache", help="stage cache folder (default: OUT/.fieldeval-cache)")
     p.add_argument("-j", "--jobs", type=int, default=1,
-                   help="replay several logs in parallel in this many worker processes (default: %(default)s)")
+                   help="worker processes (default: %(default)s): several logs are replayed in parallel, one log "
+                        "per worker; a single log has its frames decoded and detected in parallel (classical "
+                        "detectors). Results are the same for any number")
     p.add_argument("--scheduler", metavar="ADDRESS",
                    help="run the logs on this running dask.distributed scheduler (tcp://host:port), one task "
                         "per log; its workers must see the same paths (docs/cluster.md)")

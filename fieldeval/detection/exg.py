@@ -14,8 +14,8 @@ A detector is any callable ``image_bgr (H x W x 3 uint8) -> (n, 5) float array``
 
 from __future__ import annotations
 
-from collections.abc import Callable
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2

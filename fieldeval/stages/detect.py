@@ -111,51 +111,71 @@ OUTPUTS: dict[str, Output] = {
 }
 
 
+#: Row of the ``frames`` table without ``n_detections``: index, stamps, size, status.
+FrameRow = tuple[int, int, int, int, int, str]
+
+
+class FrameDetector:
+    """The per-frame body of the stage: size check, decode at the frame's own reduction,
+    detection, boxes converted to full-resolution pixel-centre coordinates. The same object
+    runs in the stage's process or in a frame worker (:mod:`.detect_workers`)."""
+
+    def __init__(self, cfg: Pipeline, camera_info: dict | None):
+        self.cfg, self.camera_info = cfg, camera_info
+        self.detectors: dict[int, Detector] = {}
+
+    def __call__(self, frame) -> tuple[FrameRow, np.ndarray, np.ndarray | None]:
+        """``(row, boxes (n, 5), image)``: the frame's row, its boxes (``x_min, y_min,
+        x_max, y_max, score``) and the decoded image (None when it was skipped)."""
+        none = np.zeros((0, 5))
+        head = (frame.index, frame.stamp_ns, frame.log_time_ns)
+        if frame.stamp_problem:   # counted in data_quality.frames.skipped and signal_checks
+            return (*head, 0, 0, frame.stamp_problem), none, None
+        size = frame_size(frame)
+        if size is not None and is_oversized(size):
+            return (*head, size[0], size[1], "oversized"), none, None
+        reduction = reduction_for_width(size[0], self.cfg.detect) if size else 1
+        img = decode_frame(frame, reduction)
+        if img is None:
+            return (*head, 0, 0, "undecodable"), none, None
+        if reduction not in self.detectors:
+            to_ground = detector_ground(self.cfg, self.camera_info, reduction)
+            self.detectors[reduction] = make_detector(self.cfg.detect, 1.0 / reduction, to_ground)
+        try:
+            boxes = np.asarray(self.detectors[reduction](img), float).reshape(-1, 5)
+        except cv2.error:
+            return (*head, 0, 0, "undecodable"), none, None
+        h, w = img.shape[:2]
+        full = np.column_stack([boxes[:, :4] * reduction - 0.5, boxes[:, 4]])
+        return (*head, w * reduction, h * reduction, "ok"), full, img
+
+
 @stage(version=3, sections=("topics", "rig", "localize", "detect"), outputs=OUTPUTS)
 def detect(read, log, cfg: Pipeline) -> dict:
     """Detect plants in every frame. Outputs ``frames`` (one row per frame with its status:
     ``ok``, ``undecodable`` or ``oversized``, see :data:`FRAME_STATUSES`) and ``detections``
     (boxes in full-resolution pixels). Each frame is decoded at the reduction its own header
-    size calls for."""
-    params = cfg.detect
+    size calls for. With frame workers (:func:`.detect_workers.frame_workers`, classical
+    detectors) frames are decoded and detected in worker processes, with the same result."""
+    from .detect_workers import detect_frames
+
     topic = cfg.topics.frames
     roles.require(log, cfg.topics.to_dict(), "frames")
-    detectors: dict[int, Detector] = {}
     frame_rows, det_rows = [], []
     total = log.topics()[topic].message_count
     frames = images.iter_frames(log, topic, check_stamps=True)
     watch = None      # a sim-only CNN meeting real photos: one warning line (detection.detectors.DomainWatch)
-    for frame in tqdm(frames, total=total, unit="frame", desc="detect", leave=False, disable=not sys.stderr.isatty()):
-        if frame.stamp_problem:   # counted in data_quality.frames.skipped and signal_checks
-            frame_rows.append((frame.index, frame.stamp_ns, frame.log_time_ns, 0, 0, frame.stamp_problem, 0))
-            continue
-        size = frame_size(frame)
-        if size is not None and is_oversized(size):
-            frame_rows.append((frame.index, frame.stamp_ns, frame.log_time_ns, size[0], size[1], "oversized", 0))
-            continue
-        reduction = reduction_for_width(size[0], params) if size else 1
-        img = decode_frame(frame, reduction)
-        if img is None:
-            frame_rows.append((frame.index, frame.stamp_ns, frame.log_time_ns, 0, 0, "undecodable", 0))
-            continue
-        if reduction not in detectors:
-            to_ground = detector_ground(cfg, _camera_info(read), reduction)
-            detectors[reduction] = make_detector(params, 1.0 / reduction, to_ground)
-        try:
-            boxes = detectors[reduction](img)
-        except cv2.error:
-            frame_rows.append((frame.index, frame.stamp_ns, frame.log_time_ns, 0, 0, "undecodable", 0))
-            continue
-        if params.detector == "cnn":
+    body = FrameDetector(cfg, _camera_info(read))
+    results = detect_frames(frames, body)
+    for row, boxes, img in tqdm(results, total=total, unit="frame", desc="detect", leave=False,
+                                disable=not sys.stderr.isatty()):
+        frame_rows.append((*row, len(boxes)))
+        if img is not None and cfg.detect.detector == "cnn":
             if watch is None:
                 from ..detection.detectors import DomainWatch
-                watch = DomainWatch(detectors[reduction], f"log {log.path}")
+                watch = DomainWatch(next(iter(body.detectors.values())), f"log {log.path}")
             watch.see(img, len(boxes))
-        h, w = img.shape[:2]
-        frame_rows.append((frame.index, frame.stamp_ns, frame.log_time_ns, w * reduction, h * reduction, "ok", len(boxes)))
-        for b in boxes:
-            x0, y0, x1, y1 = (float(c) * reduction - 0.5 for c in b[:4])
-            det_rows.append((frame.index, frame.stamp_ns, x0, y0, x1, y1, float(b[4])))
+        det_rows += [(row[0], row[1], *map(float, b)) for b in boxes]
     if watch is not None:
         watch.finish()
     frames_df = pd.DataFrame(frame_rows, columns=["frame_index", "stamp_ns", "log_time_ns", "width_px",

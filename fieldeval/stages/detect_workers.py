@@ -1,0 +1,83 @@
+"""Frame workers: one long log's frames decoded and detected in several processes.
+
+Decoding and detection are per frame and independent, so the detect stage may hand them
+to worker processes (``fieldeval run LOG -j N``, :func:`frame_workers`). The stage's
+process reads the log and sends frames in batches of :data:`BATCH_FRAMES`; each worker
+runs the same :class:`~fieldeval.stages.detect.FrameDetector` and the results come back in
+log order, so the outputs are those of one process, byte for byte. At most
+``2 x workers`` batches are in flight: memory does not grow with the log.
+
+Only the classical detectors use workers; the CNN runs in the stage's process on
+``[detect].threads`` torch threads (and watches its domain there). The number of workers
+is a property of the run, not of the pipeline: it never enters a cache key.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing
+from collections import deque
+from collections.abc import Iterable, Iterator
+from concurrent.futures import ProcessPoolExecutor
+from contextvars import ContextVar
+from itertools import islice
+
+#: Frames per task sent to a worker (about 30 KB of JPEG each at 640 x 480).
+BATCH_FRAMES = 16
+#: Detectors that run in frame workers.
+PARALLEL_DETECTORS = ("exg-otsu", "exg-improved")
+
+_WORKERS: ContextVar[int] = ContextVar("fieldeval_frame_workers", default=1)
+_body = None   # the worker process's FrameDetector
+
+
+@contextlib.contextmanager
+def frame_workers(n: int) -> Iterator[None]:
+    """Within this block the detect stage uses ``n`` frame worker processes (1: none)."""
+    token = _WORKERS.set(max(1, int(n)))
+    try:
+        yield
+    finally:
+        _WORKERS.reset(token)
+
+
+def _init(body) -> None:
+    global _body
+    _body = body
+
+
+def _work(frames: list) -> list:
+    """One batch in a worker: (row, boxes) per frame; no image goes back."""
+    return [r[:2] + (None,) for r in map(_body, frames)]
+
+
+def _batches(frames: Iterable, size: int) -> Iterator[list]:
+    it = iter(frames)
+    while batch := list(islice(it, size)):
+        yield batch
+
+
+def _context():
+    if "forkserver" in multiprocessing.get_all_start_methods():
+        ctx = multiprocessing.get_context("forkserver")
+        ctx.set_forkserver_preload(["fieldeval.stages.detect"])
+        return ctx
+    return multiprocessing.get_context("spawn")
+
+
+def detect_frames(frames: Iterable, body) -> Iterator[tuple]:
+    """``body(frame)`` for every frame, in order: in this process, or in the frame workers
+    set by :func:`frame_workers` (classical detectors only). Worker results carry no image."""
+    workers = _WORKERS.get()
+    if workers <= 1 or body.cfg.detect.detector not in PARALLEL_DETECTORS:
+        yield from map(body, frames)
+        return
+    with ProcessPoolExecutor(max_workers=workers, mp_context=_context(), initializer=_init,
+                             initargs=(body,)) as pool:
+        pending: deque = deque()
+        for batch in _batches(frames, BATCH_FRAMES):
+            pending.append(pool.submit(_work, batch))
+            if len(pending) >= 2 * workers:
+                yield from pending.popleft().result()
+        while pending:
+            yield from pending.popleft().result()
