@@ -6,7 +6,9 @@
   * decode-only: a plain loop over the same frames (the log reader + ``cv2.imdecode`` at the
     pipeline's reduced size, the pipeline's decode), and the ratio decode-only / whole process
     (1.0 = the replay costs no more than decoding its frames);
-  * a table of whole-process time and peak RSS for several log lengths (``--lengths``).
+  * a table of whole-process time and peak RSS for several log lengths (``--lengths``);
+  * with ``--jobs N``: the whole process with ``-j N`` on the main log (frame workers), on all
+    cores, next to one process on all cores; reported apart from the one-core figures.
 
 Times are wall seconds and CPU seconds (user + system of the process; on a shared machine
 the CPU figure is the one that other people's load disturbs least).
@@ -16,7 +18,7 @@ Logs are made with ``fieldeval simulate --scenario S --length-factor N --width W
 
 Usage (one core):
     taskset -c 0 .venv/bin/python benchmarks/bench_replay.py [--lengths 1,4,16] [--main 4]
-        [--scenario zhou2021_E2] [--width 640 --height 480 --fps 30] [--logs /tmp/fieldeval-bench]
+        [--scenario zhou2021_E2] [--width 640 --height 480 --fps 30] [--logs /tmp/fieldeval-bench] [--jobs 2]
 Targets: >= 30x real time and >= 0.8 of decode-only on the 4x log; peak RSS 10x log <= 1.1x.
 """
 
@@ -67,12 +69,14 @@ def log_span_s(path: Path) -> tuple[float, int]:
         return (log.end_ns - log.start_ns) / 1e9, frames
 
 
-def whole_process(path: Path) -> dict:
-    """``fieldeval run LOG --quiet`` in a fresh process: wall s and peak RSS (MiB, its own)."""
+def whole_process(path: Path, jobs: int = 1, cpus: set[int] | None = None) -> dict:
+    """``fieldeval run LOG --quiet [-j jobs]`` in a fresh process (on ``cpus`` if given, else
+    this process's): wall s, CPU s and peak RSS (MiB) of that process (not its workers)."""
     with tempfile.TemporaryDirectory() as out:
         t0 = time.perf_counter()
-        p = subprocess.Popen([*fieldeval_cmd(), "run", str(path), "--out", out, "--quiet"],
-                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        pin = (lambda: os.sched_setaffinity(0, cpus)) if cpus else None
+        p = subprocess.Popen([*fieldeval_cmd(), "run", str(path), "--out", out, "--quiet", "-j", str(jobs)],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, preexec_fn=pin)
         _, status, usage = os.wait4(p.pid, 0)
         wall = time.perf_counter() - t0
         err = p.stderr.read().decode(errors="replace")
@@ -137,7 +141,9 @@ def main() -> None:
     ap.add_argument("--logs", default=str(Path(tempfile.gettempdir()) / "fieldeval-bench"),
                     help="folder of the generated logs (reused)")
     ap.add_argument("--json", metavar="OUT", help="also write the figures as JSON")
+    ap.add_argument("--jobs", type=int, default=0, help="also time -j JOBS (frame workers) on all cores")
     args = ap.parse_args()
+    all_cpus = set(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
     one_core()
     lengths = [float(v) for v in args.lengths.split(",") if v.strip()]
     logs = {f: make_log(args, f) for f in sorted(set(lengths) | {args.main})}
@@ -176,6 +182,13 @@ def main() -> None:
         res["table"].append(row)
         print(f"{f:6g} {n:7d} {d:7.1f} {w['wall_s']:7.2f} {w['cpu_s']:7.2f} {d / w['wall_s']:7.1f} "
               f"{d / w['cpu_s']:7.1f} {w['rss_mib']:8.0f} {w['rss_mib'] / first:9.2f}")
+    if args.jobs > 1:
+        serial = whole_process(main_log, 1, all_cpus)
+        par = whole_process(main_log, args.jobs, all_cpus)
+        res["frame_workers"] = {"jobs": args.jobs, "cpus": len(all_cpus or ()), "one_process_s": serial["wall_s"],
+                                "frame_workers_s": par["wall_s"], "speed_up": serial["wall_s"] / par["wall_s"]}
+        print(f"all {len(all_cpus or ())} cores: one process {serial['wall_s']:.2f} s, -j {args.jobs} "
+              f"{par['wall_s']:.2f} s: {serial['wall_s'] / par['wall_s']:.2f}x ({dur / par['wall_s']:.1f}x real time)")
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=1) + "\n")
     if shutil.which("taskset") is None and not hasattr(os, "sched_setaffinity"):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
@@ -15,6 +17,8 @@ from fieldeval.detection.data import Sample
 from fieldeval.detection.infer import GridCnnDetector
 from fieldeval.detection.train import TrainConfig
 from fieldeval.errors import FieldevalError
+
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def _one_box(name: str) -> Sample:
@@ -114,3 +118,22 @@ def test_augment_settings_from_the_command_line():
         augment_settings("scale=0.5")
     with pytest.raises(FieldevalError, match="not a number"):
         augment_settings("blur=lots")
+
+
+def test_cli_trains_cross_validated_and_eval_shows_the_card(tmp_path, capsys):
+    from fieldeval.cli import main
+
+    logs = [str(ROOT / "sample_logs" / f"zhou2021_E{k}.mcap") for k in (1, 2)]
+    out = tmp_path / "m.pt"
+    assert main(["detector", "train", "--data", *logs, "--every", "12", "--epochs", "1", "--cv-folds", "2",
+                 "--input-size", "64", "--threads", "1", "--quiet", "--out", str(out),
+                 "--augment", "white_balance=0.1,perspective=0.03"]) == 0
+    said = capsys.readouterr().out
+    header, _ = load_checkpoint(out)
+    assert "pooled held-out F1" in said and header["cross_validation"]["folds"] == 2
+    assert header["training"]["augment"]["white_balance"] == 0.1
+    assert main(["detector", "eval", "--model", str(out), "--data", logs[0], "--every", "12", "--no-fps",
+                 "--quiet"]) == 0
+    assert "model card: pooled held-out F1" in capsys.readouterr().out
+    assert main(["detector", "train", "--data", logs[0], "--cv-folds", "1", "--out", str(out)]) == 2
+    assert "--cv-folds must be 0 (off) or at least 2" in capsys.readouterr().err

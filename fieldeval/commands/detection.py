@@ -211,6 +211,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
     print(f"  mAP@50 {_fmt(res['map50'])}  mAP@50:95 {_fmt(res['map50_95'])}  "
           f"fps {'n/a' if res['fps'] is None else format(res['fps'], '.1f')} ({size}, {res['threads']} thread(s), "
           "single process)")
+    cv = (getattr(det, "header", None) or {}).get("cross_validation")
+    if cv:   # what the model's own whole-scene cross-validation expects on new fields
+        fig = cv["pooled"]
+        print(f"  model card: pooled held-out F1 {_fmt(fig['f1'])}, mAP@50 {_fmt(fig['map50'])} over {cv['folds']} "
+              f"whole-scene folds of its training images ({fig['images']} images), at confidence "
+              f"{cv['operating_point']['confidence']:.3f}, NMS IoU {cv['operating_point']['nms_iou']}")
     if args.json:
         write_json(args.json, res)
         print(f"  wrote {args.json}", file=sys.stderr)
