@@ -27,10 +27,11 @@ NMS_IOUS = (0.45, 0.3, 0.6)
 SCORE_FLOOR = 0.001
 
 
-def scene_folds(samples: list[Sample], k: int, seed: int) -> np.ndarray:
-    """Fold (0..k-1) of every sample: whole scenes (:func:`.scenes.scene_groups`), balanced by
-    "several plants in view" so that the few crowded scenes land in different folds."""
-    groups = scene_groups(samples)
+def scene_folds(samples: list[Sample], k: int, seed: int, groups: np.ndarray | None = None) -> np.ndarray:
+    """Fold (0..k-1) of every sample: whole scenes (``groups``, default
+    :func:`.scenes.scene_groups`), balanced by "several plants in view" so that the few
+    crowded scenes land in different folds."""
+    groups = scene_groups(samples) if groups is None else groups
     n_scenes = int(groups.max()) + 1 if len(groups) else 0
     if n_scenes < k:
         raise FieldevalError(f"cross-validation over {k} folds needs at least {k} scenes (logs, or groups of photos "
@@ -84,7 +85,11 @@ def cross_validate(samples: list[Sample], classes: list[str], cfg: TrainConfig, 
     whole scenes), predict the held-out fold, pool, choose :func:`operating_point`, and score
     each fold and the pool at it. The record that goes into the final model's header."""
     say = log or (lambda m: None)
-    fold = scene_folds(samples, folds, cfg.seed)
+    groups = scene_groups(samples)
+    fold = scene_folds(samples, folds, cfg.seed, groups)
+    # scenes are found once: each fold's own validation split reuses them (a subset of whole
+    # scenes has the same components) instead of matching its photos again
+    samples = [s if s.group else replace(s, meta={**s.meta, "scene": f"scene-{g}"}) for s, g in zip(samples, groups)]
     pooled_samples: list[Sample] = []
     pooled: dict[float, list[np.ndarray]] = {t: [] for t in NMS_IOUS}
     per_fold = []

@@ -80,13 +80,15 @@ def homography_inliers(images: list[np.ndarray], *, n_features: int = 500, max_s
 
 def scene_groups(samples: list[Sample], *, min_inliers: int = 25) -> np.ndarray:
     """Scene label (0..k-1, in order of first appearance) of every sample. Samples that
-    carry a ``group`` (logs) keep it; the others are grouped by feature matching."""
+    carry a ``group`` (logs) or a ``meta["scene"]`` (found before, see
+    :func:`fieldeval.detection.crossval.cross_validate`) keep it; the others are grouped by
+    feature matching."""
     labels = np.full(len(samples), -1, np.int64)
     named = {}
-    free = [i for i, s in enumerate(samples) if not s.group]
+    free = [i for i, s in enumerate(samples) if not (s.group or s.meta.get("scene"))]
     for i, s in enumerate(samples):
-        if s.group:
-            labels[i] = named.setdefault(s.group, len(named))
+        if s.group or s.meta.get("scene"):
+            labels[i] = named.setdefault(s.group or s.meta["scene"], len(named))
     if free:
         inl = homography_inliers([samples[i].image_bgr for i in free])
         _, comp = connected_components(inl >= min_inliers, directed=False)
