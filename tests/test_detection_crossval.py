@@ -72,6 +72,9 @@ def test_cross_validated_model_carries_the_pooled_operating_point(tmp_path):
     # the final model saw every image, validated on none; the file reads back with that point
     tr = header["training"]
     assert tr["train_images"] == 12 and tr["validation_images"] == 0 and tr["val_map50"] is None
+    # ... for the folds' median best epoch of the same schedule
+    assert cv["final_epochs"] == max(1, int(np.median([f["best_epoch"] for f in cv["per_fold"]])))
+    assert tr["epochs_run"] == cv["final_epochs"] and tr["config"]["epochs"] == cfg.epochs
     file_header, _ = load_checkpoint(tmp_path / "m.pt")
     assert file_header["cross_validation"]["pooled"] == cv["pooled"]
     det = GridCnnDetector(tmp_path / "m.pt")

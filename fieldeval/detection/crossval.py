@@ -123,10 +123,15 @@ def cross_validate(samples: list[Sample], classes: list[str], cfg: TrainConfig, 
 def train_cross_validated(samples: list[Sample], classes: list[str], out_path: str | Path, cfg: TrainConfig, *,
                           folds: int = 3, data_label: str = "", progress: bool = True, log=None,
                           domain: str | None = None) -> dict:
-    """:func:`cross_validate`, then train on every sample (no validation split: the
-    schedule runs to its end) and write the model with the pooled operating point and the
-    cross-validated figures in its header; returns the header."""
+    """:func:`cross_validate`, then train on every sample and write the model with the
+    pooled operating point and the cross-validated figures in its header; returns the header.
+
+    The fold models are the weights of their best validation epoch; with nothing held out,
+    the final model takes the weights after the folds' median best epoch of the same
+    schedule (``final_epochs`` in the record), so that the procedure the figures describe is
+    the one that made the model."""
     cv = cross_validate(samples, classes, cfg, folds=folds, progress=progress, log=log)
-    final = replace(cfg, val_fraction=0.0)
+    cv["final_epochs"] = max(1, int(np.median([f["best_epoch"] for f in cv["per_fold"]])))
+    final = replace(cfg, val_fraction=0.0, stop_epoch=cv["final_epochs"])
     return train(samples, classes, out_path, final, data_label=data_label, progress=progress, log=log,
                  domain=domain, cross_validation=cv)

@@ -46,6 +46,7 @@ class TrainConfig:
     ema_decay: float = 0.999
     close_mosaic_epochs: int = 15  # the last epochs train on whole single images (YOLOv8's close_mosaic)
     nms_iou: float = 0.45
+    stop_epoch: int = 0            # stop after this many epochs of the schedule (0: run it to its end)
     init_from: str = ""            # a fieldeval model file to start from (fine-tuning); "" = from scratch
     augment: AugmentConfig = field(default_factory=AugmentConfig)
 
@@ -355,6 +356,9 @@ def _fit(model, train_set: list[Sample], val_set: list[Sample], n_classes: int, 
             break
         if time.perf_counter() - t0 > cfg.minutes * 60:
             stop_reason = f"time cap ({cfg.minutes} min)"
+            break
+        if cfg.stop_epoch and epoch + 1 >= cfg.stop_epoch:
+            stop_reason = f"stop epoch {cfg.stop_epoch} of the {cfg.epochs}-epoch schedule"
             break
     if bar:
         bar.close()
