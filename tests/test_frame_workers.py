@@ -48,3 +48,12 @@ def test_frame_workers_setting_is_scoped():
     with detect_workers.frame_workers(3):
         assert detect_workers._WORKERS.get() == 3
     assert detect_workers._WORKERS.get() == 1
+
+
+def test_cnn_in_frame_workers_gives_the_outputs_of_one_process(tmp_path):
+    """The sim-trained CNN of the nasir2023 pipeline, one torch thread per worker."""
+    log = hostile.ROOT / "sample_logs" / "nasir2023_tobacco.mcap"
+    run_log(log, tmp_path / "one")
+    run_log(log, tmp_path / "two", frame_workers=2)
+    one, two = _outputs(tmp_path / "one"), _outputs(tmp_path / "two")
+    assert one == two and one[0]["detection"]["f1"] > 0.9

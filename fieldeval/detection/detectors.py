@@ -175,12 +175,28 @@ class DomainWatch:
         self.frames = self.green = self.green_empty = 0
         self.message: str | None = None
 
+    @classmethod
+    def of_model(cls, path: str | Path, where: str) -> DomainWatch:
+        """The watch for a model file, from its header alone (no network is built); inactive
+        for imported ONNX / TorchScript files (no recorded domain)."""
+        from types import SimpleNamespace
+
+        from .checkpoint import load_checkpoint
+
+        domain = model_domain(load_checkpoint(path)[0]) if Path(path).suffix == ".pt" else None
+        return cls(SimpleNamespace(path=path, domain=domain), where)
+
     def see(self, image_bgr: np.ndarray, n_boxes: int) -> None:
         """Count one frame and its number of detections (at the detector's operating confidence)."""
+        if not self.done:
+            self.count(has_vegetation(image_bgr), n_boxes)
+
+    def count(self, green: bool, n_boxes: int) -> None:
+        """:meth:`see` with ExG's verdict on the frame already taken (:func:`has_vegetation`)."""
         if self.done:
             return
         self.frames += 1
-        if has_vegetation(image_bgr):
+        if green:
             self.green += 1
             self.green_empty += int(n_boxes) == 0
         if self.frames >= self.limit:

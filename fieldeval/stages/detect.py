@@ -150,13 +150,25 @@ class FrameDetector:
         return (*head, w * reduction, h * reduction, "ok"), full, img
 
 
+    def watched(self, frame) -> tuple[FrameRow, np.ndarray, bool | None]:
+        """``(row, boxes, green)``: :meth:`__call__` with, for a sim-only CNN, ExG's verdict on
+        whether the frame shows vegetation (:class:`~fieldeval.detection.detectors.DomainWatch`);
+        None for other detectors and skipped frames."""
+        row, boxes, img = self(frame)
+        if img is None or not any(getattr(d, "domain", None) == "sim" for d in self.detectors.values()):
+            return row, boxes, None
+        from ..detection.detectors import has_vegetation
+
+        return row, boxes, has_vegetation(img)
+
+
 @stage(version=3, sections=("topics", "rig", "localize", "detect"), outputs=OUTPUTS)
 def detect(read, log, cfg: Pipeline) -> dict:
     """Detect plants in every frame. Outputs ``frames`` (one row per frame with its status:
     ``ok``, ``undecodable`` or ``oversized``, see :data:`FRAME_STATUSES`) and ``detections``
     (boxes in full-resolution pixels). Each frame is decoded at the reduction its own header
-    size calls for. With frame workers (:func:`.detect_workers.frame_workers`, classical
-    detectors) frames are decoded and detected in worker processes, with the same result."""
+    size calls for. With frame workers (:func:`.detect_workers.frame_workers`) frames are
+    decoded and detected in worker processes, with the same result."""
     from .detect_workers import detect_frames
 
     topic = cfg.topics.frames
@@ -165,16 +177,15 @@ def detect(read, log, cfg: Pipeline) -> dict:
     total = log.topics()[topic].message_count
     frames = images.iter_frames(log, topic, check_stamps=True)
     watch = None      # a sim-only CNN meeting real photos: one warning line (detection.detectors.DomainWatch)
-    body = FrameDetector(cfg, _camera_info(read))
-    results = detect_frames(frames, body)
-    for row, boxes, img in tqdm(results, total=total, unit="frame", desc="detect", leave=False,
-                                disable=not sys.stderr.isatty()):
+    if cfg.detect.detector == "cnn" and cfg.detect.model:
+        from ..detection.detectors import DomainWatch
+        watch = DomainWatch.of_model(cfg.detect.model, f"log {log.path}")
+    results = detect_frames(frames, FrameDetector(cfg, _camera_info(read)))
+    for row, boxes, green in tqdm(results, total=total, unit="frame", desc="detect", leave=False,
+                                  disable=not sys.stderr.isatty()):
         frame_rows.append((*row, len(boxes)))
-        if img is not None and cfg.detect.detector == "cnn":
-            if watch is None:
-                from ..detection.detectors import DomainWatch
-                watch = DomainWatch(next(iter(body.detectors.values())), f"log {log.path}")
-            watch.see(img, len(boxes))
+        if watch is not None and green is not None:
+            watch.count(green, len(boxes))
         det_rows += [(row[0], row[1], *map(float, b)) for b in boxes]
     if watch is not None:
         watch.finish()

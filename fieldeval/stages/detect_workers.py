@@ -7,9 +7,10 @@ runs the same :class:`~fieldeval.stages.detect.FrameDetector` and the results co
 log order, so the outputs are those of one process, byte for byte. At most
 ``2 x workers`` batches are in flight: memory does not grow with the log.
 
-Only the classical detectors use workers; the CNN runs in the stage's process on
-``[detect].threads`` torch threads (and watches its domain there). The number of workers
-is a property of the run, not of the pipeline: it never enters a cache key.
+Every detector can run in workers; a CNN then runs in each on ``[detect].threads`` torch
+threads, and the workers send back ExG's verdict per frame for the stage's domain watch.
+The number of workers is a property of the run, not of the pipeline: it never enters a
+cache key.
 """
 
 from __future__ import annotations
@@ -24,8 +25,6 @@ from itertools import islice
 
 #: Frames per task sent to a worker (about 30 KB of JPEG each at 640 x 480).
 BATCH_FRAMES = 16
-#: Detectors that run in frame workers.
-PARALLEL_DETECTORS = ("exg-otsu", "exg-improved")
 
 _WORKERS: ContextVar[int] = ContextVar("fieldeval_frame_workers", default=1)
 _body = None   # the worker process's FrameDetector
@@ -47,8 +46,8 @@ def _init(body) -> None:
 
 
 def _work(frames: list) -> list:
-    """One batch in a worker: (row, boxes) per frame; no image goes back."""
-    return [r[:2] + (None,) for r in map(_body, frames)]
+    """One batch in a worker: ``FrameDetector.watched`` of each frame (no image goes back)."""
+    return [_body.watched(f) for f in frames]
 
 
 def _batches(frames: Iterable, size: int) -> Iterator[list]:
@@ -66,11 +65,11 @@ def _context():
 
 
 def detect_frames(frames: Iterable, body) -> Iterator[tuple]:
-    """``body(frame)`` for every frame, in order: in this process, or in the frame workers
-    set by :func:`frame_workers` (classical detectors only). Worker results carry no image."""
+    """``body.watched(frame)`` for every frame, in order: in this process, or in the frame
+    workers set by :func:`frame_workers`."""
     workers = _WORKERS.get()
-    if workers <= 1 or body.cfg.detect.detector not in PARALLEL_DETECTORS:
-        yield from map(body, frames)
+    if workers <= 1:
+        yield from map(body.watched, frames)
         return
     with ProcessPoolExecutor(max_workers=workers, mp_context=_context(), initializer=_init,
                              initargs=(body,)) as pool:
