@@ -186,6 +186,12 @@ def main() -> None:
                                "map50": m["map50"], "map50_95": m["map50_95"], "images": len(allsamp)}
         print(f"pooled {n:13s} P {p['precision']:.3f} R {p['recall']:.3f} F1 {p['f1']:.3f} mAP@50 {m['map50']:.3f} "
               f"mAP@50:95 {m['map50_95']:.3f} ({len(allsamp)} images)", flush=True)
+        if n.startswith("cnn"):   # one confidence for all folds, chosen on the pooled held-out predictions
+            from fieldeval.detection.metrics import best_f1_confidence
+            conf, f1 = best_f1_confidence(allsamp, allmap, floor=0.001)
+            report["pooled"][n]["pooled_operating_point"] = {"confidence": conf, "f1": f1}
+            print(f"pooled {n:13s} F1 {f1:.3f} at one pooled confidence {conf:.3f} (fieldeval.detection.crossval)",
+                  flush=True)
     Path(args.out).write_text(json.dumps(report, indent=1, default=float))
     print(f"wrote {args.out}", file=sys.stderr)
 
