@@ -34,7 +34,8 @@ def add_subcommands(subparsers) -> None:
                               "  fieldeval detector train --data photos/ --init models/nasir2023_sim.pt --out m.pt")
     t.add_argument("--data", nargs="+", required=True, help="a YOLO-format folder, or log files / folders of logs")
     t.add_argument("--out", required=True, help="model file to write (.pt)")
-    t.add_argument("--minutes", type=float, default=30.0, help="wall-clock cap on training (default 30)")
+    t.add_argument("--minutes", type=float, default=30.0, help="wall-clock cap on training one model (default 30; with --cv-folds K it applies "
+                                                     "to each of the K fold models and to the final one)")
     t.add_argument("--epochs", type=int, default=300, help="epochs of the learning-rate schedule (default 300)")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--input-size", type=int, default=320, help="square network input in px, multiple of 32")
@@ -52,8 +53,8 @@ def add_subcommands(subparsers) -> None:
     t.add_argument("--cv-folds", type=int, default=0, metavar="K",
                    help="first train K models on K whole-scene folds, pick the confidence and NMS IoU that maximize "
                         "F1 over their pooled held-out predictions, then train on all images (no validation split) "
-                        "and store that operating point and the figures per fold in the model (default 0: one "
-                        "validation split picks the confidence)")
+                        "up to the folds' median best epoch, and store that operating point and the figures per "
+                        "fold in the model (default 0: one validation split picks the confidence)")
     t.add_argument("--augment", default="", metavar="KEY=V,...",
                    help="augmentation settings (fieldeval/detection/augment.py::AugmentConfig), e.g. "
                         "white_balance=0.15,blur=0.3,perspective=0.05")
