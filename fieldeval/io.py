@@ -98,13 +98,13 @@ def to_jsonable(obj: Any) -> Any:
 
 def dumps_json(obj: Any) -> str:
     """Canonical JSON: sorted keys, two-space indent, repr floats, trailing newline."""
-    return json.dumps(to_jsonable(obj), sort_keys=True, indent=2, allow_nan=False) + "\n"
+    return json_bytes(obj).decode("utf-8")
 
 
 def json_bytes(obj: Any, *, batch: int = 8192) -> bytes:
-    """``dumps_json(obj)`` as UTF-8, joined in batches: the encoder's many small pieces (an
-    indented encoder yields one per token) are never all alive at once, so a large document
-    (a long log's metrics) costs its own size in memory, not ten times that."""
+    """Canonical JSON (:func:`dumps_json`) as UTF-8, joined in batches: the encoder's many
+    small pieces (an indented encoder yields one per token) are never all alive at once, so
+    a large document (a long log's metrics) costs its own size in memory, not ten times that."""
     pieces: list[str] = []
     out = bytearray()
     for piece in json.JSONEncoder(sort_keys=True, indent=2, allow_nan=False).iterencode(to_jsonable(obj)):

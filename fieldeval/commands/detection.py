@@ -34,8 +34,9 @@ def add_subcommands(subparsers) -> None:
                               "  fieldeval detector train --data photos/ --init models/nasir2023_sim.pt --out m.pt")
     t.add_argument("--data", nargs="+", required=True, help="a YOLO-format folder, or log files / folders of logs")
     t.add_argument("--out", required=True, help="model file to write (.pt)")
-    t.add_argument("--minutes", type=float, default=30.0, help="wall-clock cap on training one model (default 30; with --cv-folds K it applies "
-                                                     "to each of the K fold models and to the final one)")
+    t.add_argument("--minutes", type=float, default=30.0,
+                   help="wall-clock cap on training one model (default 30; with --cv-folds K it applies to each of "
+                        "the K fold models and to the final one)")
     t.add_argument("--epochs", type=int, default=300, help="epochs of the learning-rate schedule (default 300)")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--input-size", type=int, default=320, help="square network input in px, multiple of 32")

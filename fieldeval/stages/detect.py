@@ -149,7 +149,6 @@ class FrameDetector:
         full = np.column_stack([boxes[:, :4] * reduction - 0.5, boxes[:, 4]])
         return (*head, w * reduction, h * reduction, "ok"), full, img
 
-
     def watched(self, frame) -> tuple[FrameRow, np.ndarray, bool | None]:
         """``(row, boxes, green)``: :meth:`__call__` with, for a sim-only CNN, ExG's verdict on
         whether the frame shows vegetation (:class:`~fieldeval.detection.detectors.DomainWatch`);
