@@ -60,6 +60,21 @@ def test_output_is_s_by_s_by_5b_plus_c():
     """Nasir's 13 x 13 x 16 tensor: 416 px input, B = 3, C = 1."""
     m = GridDetector(default_arch(1, [[20, 20], [60, 60], [120, 120]], 416, **SMALL))
     assert tuple(m(torch.zeros(1, 3, 416, 416)).shape) == (1, 16, 13, 13)
+    fine = GridDetector(default_arch(1, [[20, 20], [60, 60], [120, 120]], 416, **SMALL, stride=16))
+    assert tuple(fine(torch.zeros(1, 3, 416, 416)).shape) == (1, 16, 26, 26)     # stride 16: twice as fine
+    with pytest.raises(ValueError, match="stride"):
+        default_arch(1, [[20, 20]], 416, stride=8)
+
+
+def test_a_stride_16_model_trains_and_detects(tmp_path):
+    cfg = TrainConfig(input_size_px=64, epochs=2, batch_size=4, seed=0, threads=1, warmup_epochs=0.5,
+                      close_mosaic_epochs=0, patience_epochs=100, stride=16, **SMALL)
+    samples = synthetic(10, 0)
+    header = train(samples[:8], ["plant"], tmp_path / "f.pt", cfg, val_samples=samples[8:], progress=False,
+                   log=lambda m: None)
+    assert header["arch"]["stride"] == 16
+    det = GridCnnDetector(tmp_path / "f.pt")
+    assert det.stride == 16 and det.detect(samples[0].image_bgr, confidence=0.0).shape[1] == 6
 
 
 def test_targets_centre_cell_and_two_neighbours():

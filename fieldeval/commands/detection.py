@@ -51,6 +51,8 @@ def add_subcommands(subparsers) -> None:
     t.add_argument("--domain", choices=["auto", "sim", "real"], default="auto",
                    help="what the training images are, recorded in the model file (default auto: 'sim' when "
                         "all data are logs with ground-truth boxes, i.e. the simulator's, else 'real')")
+    t.add_argument("--stride", type=int, choices=[16, 32], default=32,
+                   help="output grid stride: 32 (Nasir's grid, 10 x 10 at 320 px) or 16 (twice as fine)")
     t.add_argument("--cv-folds", type=int, default=0, metavar="K",
                    help="first train K models on K whole-scene folds, pick the confidence and NMS IoU that maximize "
                         "F1 over their pooled held-out predictions, then train on all images (no validation split) "
@@ -153,7 +155,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     cfg = TrainConfig(input_size_px=args.input_size, epochs=args.epochs, minutes=args.minutes,
                       batch_size=args.batch_size, val_fraction=args.val_fraction, seed=args.seed,
                       threads=args.threads, patience_epochs=args.patience, init_from=args.init or "",
-                      augment=augment)
+                      augment=augment, stride=args.stride)
     domain = None if args.domain == "auto" else args.domain
     common = {"data_label": " ".join(args.data), "progress": not args.quiet, "domain": domain}
     if args.cv_folds:

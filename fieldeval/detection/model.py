@@ -20,16 +20,21 @@ import torch
 from torch import nn
 
 STRIDE = 32
+#: Output strides the network can have.
+STRIDES = (16, 32)
 
 
 def default_arch(n_classes: int, anchors_px: list[list[float]], input_size_px: int = 320,
                  widths: tuple[int, ...] = (16, 32, 64, 128, 256), blocks: tuple[int, ...] = (0, 1, 1, 1, 1),
-                 sppf: bool = True) -> dict:
+                 sppf: bool = True, stride: int = STRIDE) -> dict:
     """Architecture header: ``widths``/``blocks`` per stride-2 stage, anchors in input
-    pixels, ``sppf``: a pyramid-pooling block on the stride-32 map."""
+    pixels, ``sppf``: a pyramid-pooling block on the stride-32 map; ``stride`` of the output
+    grid: 32 (Nasir's 13 x 13 at 416 px) or 16 (a grid twice as fine, for small leaves)."""
+    if stride not in STRIDES:
+        raise ValueError(f"arch: output stride must be one of {STRIDES}, got {stride}")
     return {"kind": "fieldeval-grid-yolo", "n_classes": int(n_classes), "widths": list(widths),
             "blocks": list(blocks), "anchors_px": [[float(w), float(h)] for w, h in anchors_px],
-            "stride": STRIDE, "passthrough": True, "sppf": bool(sppf), "input_size_px": int(input_size_px)}
+            "stride": int(stride), "passthrough": True, "sppf": bool(sppf), "input_size_px": int(input_size_px)}
 
 
 def _cbl(ci: int, co: int, k: int = 3, s: int = 1) -> nn.Sequential:
@@ -82,9 +87,15 @@ class GridDetector(nn.Module):
         self.stages = nn.ModuleList(stages)
         c16, c32 = widths[3], widths[4]
         self.sppf = SPPF(c32) if arch.get("sppf", False) else nn.Identity()
-        self.reduce16 = _cbl(c16, c16 // 4, 1)              # passthrough: 1/4 channels, then 2x2 -> channels
-        self.neck = _cbl(c32 + c16, c32, 3)
-        self.head = nn.Conv2d(c32, 5 * self.n_anchors + self.n_classes, 1)
+        self.fine = int(arch.get("stride", STRIDE)) == 16
+        if self.fine:                                        # stride 16: the stride-32 map upsampled onto the stride-16 one
+            self.lateral = _cbl(c32, c16, 1)
+            self.neck = _cbl(2 * c16, c16, 3)
+            self.head = nn.Conv2d(c16, 5 * self.n_anchors + self.n_classes, 1)
+        else:
+            self.reduce16 = _cbl(c16, c16 // 4, 1)          # passthrough: 1/4 channels, then 2x2 -> channels
+            self.neck = _cbl(c32 + c16, c32, 3)
+            self.head = nn.Conv2d(c32, 5 * self.n_anchors + self.n_classes, 1)
         self.register_buffer("anchors", torch.tensor(arch["anchors_px"], dtype=torch.float32), persistent=False)
         self._init_head()
 
@@ -102,6 +113,9 @@ class GridDetector(nn.Module):
             x = s(x)
             if i == 3:
                 p16 = x
+        if self.fine:
+            top = nn.functional.interpolate(self.lateral(self.sppf(x)), scale_factor=2.0, mode="nearest")
+            return self.head(self.neck(torch.cat([top, p16], 1)))
         p = nn.functional.pixel_unshuffle(self.reduce16(p16), 2)
         return self.head(self.neck(torch.cat([self.sppf(x), p], 1)))
 

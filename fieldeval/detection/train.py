@@ -43,6 +43,7 @@ class TrainConfig:
     widths: tuple[int, ...] = (16, 32, 64, 128, 256)
     blocks: tuple[int, ...] = (0, 1, 1, 1, 1)
     sppf: bool = True
+    stride: int = 32               # output grid: 32 (10 x 10 at 320 px) or 16 (20 x 20)
     ema_decay: float = 0.999
     close_mosaic_epochs: int = 15  # the last epochs train on whole single images (YOLOv8's close_mosaic)
     nms_iou: float = 0.45
@@ -224,6 +225,8 @@ def _checked_domain(samples: list[Sample], cfg: TrainConfig, domain: str | None)
     """The training domain (``sim`` / ``real``); FieldevalError for settings that cannot train."""
     if cfg.input_size_px % 32:
         raise FieldevalError(f"input size {cfg.input_size_px} px must be a multiple of 32")
+    if cfg.stride not in (16, 32):
+        raise FieldevalError(f"output stride must be 16 or 32, got {cfg.stride}")
     if not samples:
         raise FieldevalError("no training images")
     if domain is None:
@@ -257,7 +260,7 @@ def _new_model(train_set: list[Sample], classes: list[str], cfg: TrainConfig, sa
     wh = np.concatenate([(s.boxes_px[:, 2:] - s.boxes_px[:, :2]) * size / max(s.width_px, s.height_px)
                          for s in train_set if len(s.boxes_px)] or [np.zeros((0, 2))])
     anchors = kmeans_anchors(wh, cfg.n_anchors, cfg.seed)
-    arch = default_arch(len(classes), anchors.round(2).tolist(), size, cfg.widths, cfg.blocks, cfg.sppf)
+    arch = default_arch(len(classes), anchors.round(2).tolist(), size, cfg.widths, cfg.blocks, cfg.sppf, cfg.stride)
     model = GridDetector(arch)
     init_note = None
     if cfg.init_from:
