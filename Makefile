@@ -3,7 +3,7 @@ PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: setup demo test tables bench clean
+.PHONY: setup demo test check-portable tables bench clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -20,8 +20,19 @@ demo: setup
 	$(BIN)/fieldeval run sample_logs/*.mcap --out out --quiet
 	$(BIN)/fieldeval tables --runs out --out out/reports --quiet
 
+# The suite, then the checks against committed files once more as another CPU would compute
+# them (check-portable).
 test:
 	$(BIN)/python -m pytest -q
+	$(MAKE) --no-print-directory check-portable
+
+# What compares results with committed files (reports/, sample_logs/), run as on an older CPU:
+# oneDNN's convolutions limited to SSE4.1, numpy's dispatched SIMD loops off (its x86-64-v2
+# baseline stays), numba's compiled loops off (the plain-Python step loops run instead).
+PORTABLE_ENV := ONEDNN_MAX_CPU_ISA=SSE41 NPY_DISABLE_CPU_FEATURES="X86_V3 X86_V4 AVX512_ICL AVX512_SPR" NUMBA_DISABLE_JIT=1
+check-portable:
+	$(PORTABLE_ENV) $(BIN)/python -m pytest -q tests/test_reports.py \
+		"tests/test_sim.py::test_committed_sample_log_regenerates"
 
 tables:
 	$(BIN)/fieldeval tables

@@ -42,3 +42,31 @@ def aral_tobacco() -> Path:
     if not aral_tobacco_present():
         pytest.skip(skip_reason())
     return aral_tobacco_dir()
+
+
+@pytest.fixture(autouse=True)
+def _in_own_folder(tmp_path, monkeypatch):
+    """Every test runs in its own empty folder: nothing a test does depends on, or lands in,
+    the folder pytest was started from (the clone's ``out/`` and ``out/runs.duckdb`` that
+    ``make demo`` leaves, a registry in the current folder)."""
+    monkeypatch.chdir(tmp_path)
+
+
+#: What the tests must leave as they found it: the main job's outputs and the paper runs.
+UNTOUCHED = ("out", "reports")
+
+
+def _listing(root: Path) -> dict[str, tuple[int, int]]:
+    return {str(p.relative_to(REPO)): (p.stat().st_mtime_ns, p.stat().st_size)
+            for p in root.rglob("*") if p.is_file()} if root.is_dir() else {}
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _clone_outputs_untouched():
+    """Fails the session when a test wrote into the clone's ``out/`` or ``reports/``."""
+    before = {name: _listing(REPO / name) for name in UNTOUCHED}
+    yield
+    for name in UNTOUCHED:
+        after = _listing(REPO / name)
+        changed = sorted(k for k in set(before[name]) | set(after) if before[name].get(k) != after.get(k))
+        assert not changed, f"tests changed the clone's {name}/: {changed[:5]}"

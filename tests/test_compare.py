@@ -19,6 +19,7 @@ from fieldeval.runs.compare import (
     Run,
     bootstrap_difference,
     deviation_intervals,
+    load_run,
     numeric_metrics,
     own_band_deviations,
     parse_gate,
@@ -224,10 +225,11 @@ def test_report_one_run_per_row_equals_metrics_json(runs, tmp_path, capsys):
     assert [r["experiment"] for r in rows] == ["a", "b"]
     for r, run in zip(rows, runs):
         p = run.metrics["spray_deviation"]["pooled_mm"]
-        assert float(r["AE"]) == pytest.approx(p["AE"], rel=1e-12) and float(r["ME"]) == pytest.approx(p["ME"])
-        assert float(r["ci95_hi"]) == pytest.approx(p["ci95"][1], rel=1e-12) and int(r["n"]) == p["n"]
+        # the tables keep 0.1 mm and 4 decimals of a fraction (docs/metrics.md, "Precision of the reports")
+        assert float(r["AE"]) == pytest.approx(p["AE"], abs=0.05) and float(r["ME"]) == pytest.approx(p["ME"], abs=0.05)
+        assert float(r["ci95_hi"]) == pytest.approx(p["ci95"][1], abs=0.05) and int(r["n"]) == p["n"]
     summary = _csv_rows(tmp_path / "rep" / "summary.csv")
-    assert float(summary[1]["saving"]) == pytest.approx(b.metrics["chemical"]["saving"], rel=1e-12)
+    assert float(summary[1]["saving"]) == pytest.approx(b.metrics["chemical"]["saving"], abs=5e-5)
     for name in ("table1.md", "table1.tex", "table1_d_u.csv", "summary.md", "tables.json",
                  "fig15_deviation_boxes.png", "deviation_ecdf.png", "track_00.png", "track_01.png"):
         assert (tmp_path / "rep" / name).is_file(), name
@@ -242,17 +244,21 @@ def test_report_groups_are_pooled_not_averaged(runs, tmp_path):
     assert row["experiment"] == "zhou2021_E1.mcap"
     x = np.concatenate([own_band_deviations(r.out_dir)[c].to_numpy(float) for r in runs for c in ("d_u_mm", "d_l_mm")])
     assert int(row["n"]) == x.size == 224
-    assert float(row["AE"]) == pytest.approx(np.mean(np.abs(x)), rel=1e-12)
-    assert float(row["RMSE"]) == pytest.approx(math.sqrt(np.mean(x * x)), rel=1e-12)
-    assert float(row["ME"]) == pytest.approx(np.max(np.abs(x)), rel=1e-12)
+    assert float(row["AE"]) == pytest.approx(np.mean(np.abs(x)), abs=0.05)      # tables keep 0.1 mm
+    assert float(row["RMSE"]) == pytest.approx(math.sqrt(np.mean(x * x)), abs=0.05)
+    assert float(row["ME"]) == pytest.approx(np.max(np.abs(x)), abs=0.05)
     (s,) = _csv_rows(tmp_path / "rep" / "summary.csv")
     ca, cb = a.metrics["correct_spray"], b.metrics["correct_spray"]
     pooled_rate = (ca["n_correct"] + cb["n_correct"]) / (ca["n_targets"] + cb["n_targets"])
     assert float(s["correct_rate"]) == pytest.approx(pooled_rate)
     ha, hb = a.metrics["chemical"], b.metrics["chemical"]
     pooled_saving = 1 - (ha["target_l"] + hb["target_l"]) / (ha["broadcast_l"] + hb["broadcast_l"])
-    assert float(s["saving"]) == pytest.approx(pooled_saving, rel=1e-12)
+    assert float(s["saving"]) == pytest.approx(pooled_saving, abs=5e-5)     # and 4 decimals of a fraction
+    from fieldeval.runs.report import pooled_metrics
+
+    full = pooled_metrics([load_run(str(r.out_dir), None) for r in runs])["chemical"]["saving"]   # before rounding
     mean_of_savings = (ha["saving"] + hb["saving"]) / 2
+    assert full == pytest.approx(pooled_saving, rel=1e-12)
     assert abs(pooled_saving - mean_of_savings) > 1e-6  # the two readings differ: the test can tell them apart
 
 

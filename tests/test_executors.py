@@ -1,20 +1,16 @@
-"""Several logs: the local Dask executor gives exactly what the in-process one gives."""
+"""Several logs: worker processes give what the in-process executor gives (numbers within
+tests/numeric.py's tolerances: another process may pick other oneDNN kernels)."""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
+
+from numeric import assert_runs_agree
 
 from fieldeval.executors import Task, output_dirs, run_logs, run_tasks
 from fieldeval.run import RunFailure, RunOutcome
 
 SAMPLES = Path(__file__).resolve().parent.parent / "sample_logs"
-
-
-def _metrics_text(res: RunOutcome) -> str:
-    m = dict(res.metrics)
-    m.pop("performance")
-    return json.dumps(m, sort_keys=True)
 
 
 def test_dask_equals_in_process_and_isolates_failures(tmp_path, tmp_path_factory):
@@ -29,10 +25,7 @@ def test_dask_equals_in_process_and_isolates_failures(tmp_path, tmp_path_factory
     for s, p in zip(serial, parallel):
         if isinstance(s, RunOutcome):
             assert not any(p.metrics["performance"]["stages_from_cache"].values())  # computed on the workers
-            assert _metrics_text(s) == _metrics_text(p)
-    for name in ("zhou2021_E2", "zhou2021_E1"):
-        for f in sorted((tmp_path / "serial" / name / "tables").glob("*.parquet")):
-            assert f.read_bytes() == (tmp_path / "dask" / name / "tables" / f.name).read_bytes(), f.name
+            assert_runs_agree(s.out_dir, p.out_dir)
 
 
 def test_run_tasks_keeps_task_order(tmp_path):

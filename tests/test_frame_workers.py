@@ -1,22 +1,16 @@
-"""Frame workers (``fieldeval run LOG -j N``): the same outputs as one process, byte for byte,
-on logs with frames that must be skipped (swapped stamps, a cut JPEG, an oversized frame)."""
+"""Frame workers (``fieldeval run LOG -j N``): the same outputs as one process (numbers within
+tests/numeric.py's tolerances: a worker runs the CNN on one torch thread, whose oneDNN
+kernels may differ in the last bits), on logs with frames that must be skipped (swapped
+stamps, a cut JPEG, an oversized frame)."""
 
 from __future__ import annotations
 
-import json
-
 import hostile
 import pytest
+from numeric import assert_runs_agree
 
 from fieldeval.run import run_log
 from fieldeval.stages import detect_workers
-
-
-def _outputs(out):
-    """Every table's bytes and metrics.json less its wall-clock section."""
-    metrics = json.loads((out / "metrics.json").read_text())
-    metrics.pop("performance")
-    return metrics, {p.name: p.read_bytes() for p in sorted((out / "tables").glob("*.parquet"))}
 
 
 @pytest.fixture(scope="module")
@@ -31,7 +25,7 @@ def faulty_log(tmp_path_factory):
 def test_frame_workers_give_the_outputs_of_one_process(faulty_log, tmp_path):
     one = run_log(faulty_log, tmp_path / "one")
     two = run_log(faulty_log, tmp_path / "two", frame_workers=2)
-    assert _outputs(tmp_path / "one") == _outputs(tmp_path / "two")
+    assert_runs_agree(tmp_path / "one", tmp_path / "two")
     statuses = set(one.table("detect.frames")["status"])
     assert {"ok", "oversized"} <= statuses and len(statuses) >= 3       # the skipped frames went through the workers
     assert two.table("detect.detections").shape[0] > 0
@@ -53,7 +47,7 @@ def test_frame_workers_setting_is_scoped():
 def test_cnn_in_frame_workers_gives_the_outputs_of_one_process(tmp_path):
     """The sim-trained CNN of the nasir2023 pipeline, one torch thread per worker."""
     log = hostile.ROOT / "sample_logs" / "nasir2023_tobacco.mcap"
-    run_log(log, tmp_path / "one")
+    one = run_log(log, tmp_path / "one")
     run_log(log, tmp_path / "two", frame_workers=2)
-    one, two = _outputs(tmp_path / "one"), _outputs(tmp_path / "two")
-    assert one == two and one[0]["detection"]["f1"] > 0.9
+    assert_runs_agree(tmp_path / "one", tmp_path / "two")
+    assert one.metrics["detection"]["f1"] > 0.9

@@ -30,6 +30,7 @@ from pathlib import Path
 import hostile as h
 import pandas as pd
 import pytest
+from numeric import assert_close
 
 pytestmark = pytest.mark.slow
 
@@ -124,10 +125,8 @@ def comparable(metrics: dict) -> dict:
 
 
 def assert_same_metrics(got: dict, truth: dict, what: str) -> None:
-    a, b = comparable(got), comparable(truth)
-    differ = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
-    assert not differ, f"metrics differ from {what} in {differ}: " + "; ".join(
-        f"{k}: got {json.dumps(a.get(k))[:300]} expected {json.dumps(b.get(k))[:300]}" for k in differ[:3])
+    """The same figures as ``truth`` (another process's replay: tests/numeric.py's tolerances)."""
+    assert_close(comparable(got), comparable(truth), f"metrics of this replay and {what}")
 
 
 def counted(metrics: dict, topic: str) -> int:

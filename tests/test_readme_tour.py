@@ -21,6 +21,7 @@ from pathlib import Path
 
 import pytest
 from conftest import REPO, aral_tobacco_present, shared_data_dir, skip_reason
+from numeric import assert_close, assert_same_report_files
 
 README = REPO / "README.md"
 TOUR_HEADING = "## A tour of the commands"
@@ -136,15 +137,14 @@ def test_readme_tour_runs_as_written(tmp_path):
         committed = REPO / "reports" / paper
         fresh = clone / "reports" / paper
         assert sorted(p.name for p in fresh.iterdir()) == sorted(p.name for p in committed.iterdir())
-        stale = [p.name for p in committed.iterdir() if p.suffix in (".md", ".tex", ".csv", ".json")
-                 and p.read_bytes() != (fresh / p.name).read_bytes()]
-        assert not stale, f"reports/{paper}: {stale} differ from what the tour's `fieldeval tables` made"
+        assert_same_report_files(fresh, committed, sorted(p.name for p in committed.iterdir()
+                                                          if p.suffix in (".md", ".tex", ".csv", ".json")))
     assert (clone / "my_reports" / "zhou2021" / "table1.md").is_file()
     mine = metrics(clone / "my_reports" / ".runs" / "zhou2021" / "e1" / "metrics.json")
     for bag in ("my_bag", "e1_bag"):              # "same metrics as e1.mcap"
         m = metrics(clone / "out" / bag / "metrics.json")
         assert m["log"]["format"] == ("ros2-bag" if bag == "my_bag" else "ros1-bag")
-        assert {k: m[k] for k in FORMAT_FREE} == {k: mine[k] for k in FORMAT_FREE}
+        assert_close({k: m[k] for k in FORMAT_FREE}, {k: mine[k] for k in FORMAT_FREE}, f"{bag} and e1.mcap")
     damage = metrics(clone / "out" / "cut" / "metrics.json")["data_quality"]["damage"]
     assert damage["damaged"] is True
     fit = json.loads((clone / "fit.json").read_text())

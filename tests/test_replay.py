@@ -9,6 +9,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 from logfactory import convert_log
+from numeric import assert_runs_agree
 
 from fieldeval.run import run_log
 
@@ -67,19 +68,15 @@ def test_changing_an_evaluation_parameter_reruns_only_evaluate(tmp_path, e1_runs
 
 
 @pytest.mark.parametrize("target", ["ros2_sqlite3", "ros2_mcap", "ros1.bag"])
-def test_bag_formats_give_identical_results(tmp_path, e1_runs, target):
+def test_bag_formats_give_the_same_results(tmp_path, e1_runs, target):
+    """Another container, another reader (rosbags): the same metrics and tables (tests/numeric.py)."""
     d, _ = e1_runs
     if target.endswith(".bag"):
         bag = convert_log(E1, tmp_path / target)
     else:
         bag = convert_log(E1, tmp_path / target, storage=target.split("_")[1])
     m = run_log(bag, tmp_path / "out", pipeline="zhou2021").metrics
-    ref = deterministic_part(d / "a" / "metrics.json")
-    got = deterministic_part(tmp_path / "out" / "metrics.json")
-    for m_ in (ref, got):
-        m_.pop("log")
-    assert got == ref
-    assert tables_bytes(tmp_path / "out") == tables_bytes(d / "a")
+    assert_runs_agree(tmp_path / "out", d / "a", ignore=("log",))
     assert m["log"]["format"] == ("ros1-bag" if target.endswith(".bag") else "ros2-bag")
 
 

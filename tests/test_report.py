@@ -28,6 +28,7 @@ from fieldeval.report.tables import (
     COMPARISON_COLUMNS,
     TABLE1_COLUMNS,
     ZHOU_TABLE1,
+    decimals_of,
     run_summary_rows,
     tex_escape,
     write_table,
@@ -42,10 +43,10 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 # ---------------------------------------------------------------- write_table
 
 ROWS = [
-    {"name": "E1_indoor", "n": 50, "AE": 15.04, "rate": 0.99056, "ci": [12.25, -0.04], "ok": True},
-    {"name": "100% field", "n": 7, "AE": float("nan"), "rate": None, "ci": [None, 3.0], "ok": False},
+    {"name": "E1_indoor", "n": 50, "AE": 15.04, "correct_rate": 0.99056, "ci_mm": [12.25, -0.04], "ok": True},
+    {"name": "100% field", "n": 7, "AE": float("nan"), "correct_rate": None, "ci_mm": [None, 3.0], "ok": False},
 ]
-COLS = ["name", "n", "AE", "rate", "ci", "ok"]
+COLS = ["name", "n", "AE", "correct_rate", "ci_mm", "ok"]
 
 
 def test_write_table_csv_parses_back(tmp_path):
@@ -53,28 +54,28 @@ def test_write_table_csv_parses_back(tmp_path):
     assert set(paths) == {"md", "tex", "csv"} and all(p.is_file() for p in paths.values())
     with open(paths["csv"], newline="") as f:
         back = list(csv.DictReader(f))
-    assert list(back[0]) == ["name", "n", "AE", "rate", "ci_lo", "ci_hi", "ok"]
+    assert list(back[0]) == ["name", "n", "AE", "correct_rate", "ci_mm_lo", "ci_mm_hi", "ok"]
     assert back[0]["name"] == "E1_indoor" and int(back[0]["n"]) == 50
-    assert float(back[0]["AE"]) == 15.04 and float(back[0]["rate"]) == 0.99056  # full precision
-    assert float(back[0]["ci_lo"]) == 12.25 and float(back[0]["ci_hi"]) == -0.04
-    assert back[1]["AE"] == "" and back[1]["rate"] == "" and back[1]["ci_lo"] == "" and back[1]["ci_hi"] == "3.0"
+    # rounded to what the measurement supports: mm to 0.1, fractions to 4 decimals; -0.04 -> 0.0, not -0.0
+    assert back[0]["AE"] == "15.0" and back[0]["correct_rate"] == "0.9906"
+    assert back[0]["ci_mm_lo"] == "12.2" and back[0]["ci_mm_hi"] == "0.0"
+    assert back[1]["AE"] == "" and back[1]["correct_rate"] == "" and back[1]["ci_mm_lo"] == "" and back[1]["ci_mm_hi"] == "3.0"
     assert back[0]["ok"] == "true" and back[1]["ok"] == "false"
     df = pd.read_csv(paths["csv"])
-    assert df["AE"].iloc[0] == 15.04 and math.isnan(df["AE"].iloc[1])
+    assert df["AE"].iloc[0] == 15.0 and math.isnan(df["AE"].iloc[1])
 
 
 def test_write_table_markdown_and_latex(tmp_path):
-    paths = write_table(ROWS, COLS, tmp_path, "t", caption="Spray 80% d_u (mm)", float_digits={"rate": 3, "*": 1},
-                        headers={"AE": "AE (mm)"})
+    paths = write_table(ROWS, COLS, tmp_path, "t", caption="Spray 80% d_u (mm)", headers={"AE": "AE (mm)"})
     md = paths["md"].read_text()
     assert "**Spray 80% d_u (mm)**" in md
-    assert "| name | n | AE (mm) | rate | ci | ok |" in md
+    assert "| name | n | AE (mm) | correct_rate | ci_mm | ok |" in md
     assert "|:---|---:|---:|---:|---:|:---|" in md
-    assert "| E1_indoor | 50 | 15.0 | 0.991 | [12.2, 0.0] | yes |" in md  # -0.04 -> 0.0, not -0.0
+    assert "| E1_indoor | 50 | 15.0 | 0.9906 | [12.2, 0.0] | yes |" in md  # -0.04 -> 0.0, not -0.0
     assert "| 100% field | 7 | n/a | n/a | [n/a, 3.0] | no |" in md
     tex = paths["tex"].read_text()
     assert r"\caption{Spray 80\% d\_u (mm)}" in tex
-    assert r"E1\_indoor & 50 & 15.0 & 0.991 & [12.2, 0.0] & yes \\" in tex
+    assert r"E1\_indoor & 50 & 15.0 & 0.9906 & [12.2, 0.0] & yes \\" in tex
     assert r"100\% field" in tex
     for rule in (r"\toprule", r"\midrule", r"\bottomrule", r"\begin{tabular}{lrrrrl}"):
         assert rule in tex
@@ -89,6 +90,35 @@ def test_write_table_is_deterministic_and_checks_rows(tmp_path):
     assert not list(tmp_path.glob("a/.*"))  # no temporary files left behind
     with pytest.raises(FieldevalError, match="row 1 has no value for column.*AE"):
         write_table([{"AE": 1.0}, {"n": 2}], ["AE"], tmp_path, "bad", caption="c")
+
+
+def test_last_bit_differences_do_not_reach_the_files(tmp_path):
+    """What another CPU computes (the same figures, a few ulps apart: oneDNN's kernels moved
+    chemical.saving in its 8th digit) writes the same md, tex, csv and tables.json."""
+    def nudged(v, ulps=3):
+        for _ in range(ulps):
+            v = float(np.nextafter(v, np.inf))
+        return v
+
+    rows = [{"name": "x", "saving": 0.721030312208423, "AE": 15.0372, "rise_time_s": 0.16658990832182252,
+             "flow_lpm": 0.8518350577544865, "pwm": 113.10622655666879, "ci_mm": [-8.96, 29.04]}]
+    other_cpu = [{**rows[0], "saving": 0.7210302097601753, "AE": 15.0372 * (1 + 1e-12),
+                  "rise_time_s": 0.16658990832182252 * (1 - 1e-12)}]
+    ulps = [{k: nudged(v) if isinstance(v, float) else [nudged(x) for x in v] if isinstance(v, list) else v
+             for k, v in rows[0].items()}]
+    for name, variant in (("a", rows), ("b", other_cpu), ("c", ulps)):
+        write_table(variant, list(rows[0]), tmp_path / name, "t", caption="c")
+        write_tables_json({"t": variant}, tmp_path / name / "tables.json")
+    for f in ("t.md", "t.tex", "t.csv", "tables.json"):
+        assert (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes() == (tmp_path / "c" / f).read_bytes(), f
+    assert json.loads((tmp_path / "a" / "tables.json").read_text())["t"][0]["saving"] == 0.721
+
+
+def test_a_float_column_must_declare_its_precision(tmp_path):
+    assert decimals_of("d_u_mm") == 1 and decimals_of("saving") == 4 and decimals_of("settling_time_s") == 3
+    with pytest.raises(FieldevalError, match="'speed' holds floats but declares no precision"):
+        write_table([{"speed": 1.5}], ["speed"], tmp_path, "t", caption="c")
+    write_table([{"speed": 2}], ["speed"], tmp_path, "ints", caption="c")    # ints need no precision
 
 
 def test_tex_escape():
@@ -159,10 +189,10 @@ def test_run_summary_rows_and_tables_json(tmp_path):
                 "chemical": {"saving": 0.468}, "detection": {"available": False, "reason": "no boxes"}}}
     rows = run_summary_rows(m)
     assert rows[0]["n_correct"] == 525 and rows[0]["saving"] == 0.468 and rows[0]["precision"] is None
-    path = write_tables_json({"summary": rows, "t1": [{"x": float("nan"), "ci": (1.0, 2.0)}]}, tmp_path / "tables.json")
+    path = write_tables_json({"summary": rows, "t1": [{"x_mm": float("nan"), "ci_mm": (1.0, 2.0)}]}, tmp_path / "tables.json")
     back = json.loads(path.read_text())
     assert back["summary"][0]["correct_rate_ci95"] == [0.978, 0.996]
-    assert back["t1"] == [{"x": None, "ci": [1.0, 2.0]}]
+    assert back["t1"] == [{"x_mm": None, "ci_mm": [1.0, 2.0]}]
     assert path.read_text() == json.dumps(back, sort_keys=True, indent=2) + "\n"
 
 

@@ -1,9 +1,14 @@
 """reports/ must be what `fieldeval tables` makes from the committed sample logs today.
 
-Tables (Markdown, LaTeX, CSV, tables.json) are compared byte for byte, except the
-detector frames/s of table5_fps (wall clock); figures are regenerated too and must exist,
-but are not compared (they are drawn from the same tables,
-and their pixels depend on the font stack). Regenerate with ``fieldeval tables``.
+Tables (Markdown, LaTeX, CSV, tables.json) hold every figure rounded to what its
+measurement supports (docs/metrics.md, "Precision of the reports"), so they come out the
+same on any CPU; they are compared as text whose numbers may differ by one unit in their
+last decimal (a figure on a rounding edge: tests/numeric.py), except the detector frames/s
+of table5_fps (wall clock). Figures are regenerated too and must exist, but are not
+compared (they are drawn from the same tables, and their pixels depend on the font stack).
+Regenerate with ``fieldeval tables``. CI runs this file a second time as another CPU would
+compute (``make check-portable``: oneDNN limited to SSE4.1, numpy's optional CPU features
+off, numba off).
 """
 
 from __future__ import annotations
@@ -11,6 +16,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from numeric import assert_same_report_files
 
 from fieldeval.papers import PAPERS, build_paper_tables
 
@@ -28,6 +34,4 @@ def test_reports_are_current(tmp_path, paper):
     made = {p.name for p in fresh.iterdir() if p.is_file()}
     have = {p.name for p in committed.iterdir() if p.is_file()} if committed.is_dir() else set()
     assert made == have, f"reports/{paper} is stale (files differ): run `fieldeval tables`"
-    stale = [n for n in sorted(made) if Path(n).suffix in TEXT and n not in TIMING
-             and (fresh / n).read_bytes() != (committed / n).read_bytes()]
-    assert not stale, f"reports/{paper} is stale ({', '.join(stale)}): run `fieldeval tables`"
+    assert_same_report_files(fresh, committed, [n for n in sorted(made) if Path(n).suffix in TEXT and n not in TIMING])

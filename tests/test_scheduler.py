@@ -1,5 +1,6 @@
 """An existing dask.distributed cluster (a real ``dask scheduler`` and ``dask worker``
-started here, no dashboard): results byte-identical to in-process, failures per log."""
+started here, no dashboard): results equal to in-process (numbers within tests/numeric.py's
+tolerances: the worker is another process), failures per log."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
+from numeric import assert_runs_agree
 
 from fieldeval.executors import run_logs
 from fieldeval.run import RunFailure, RunOutcome
@@ -84,12 +86,6 @@ def in_process(tmp_path_factory):
     return run_logs([SAMPLES / n for n in LOGS], tmp_path_factory.mktemp("serial"), cache_dir=cache)
 
 
-def _metrics_text(res: RunOutcome) -> str:
-    m = json.loads((res.out_dir / "metrics.json").read_text())
-    m.pop("performance")
-    return json.dumps(m, sort_keys=True)
-
-
 def test_existing_cluster_equals_in_process(cluster, in_process, tmp_path):
     logs = [SAMPLES / LOGS[0], tmp_path / "missing.mcap", SAMPLES / LOGS[1]]
     seen = []
@@ -100,9 +96,7 @@ def test_existing_cluster_equals_in_process(cluster, in_process, tmp_path):
     for ref, got in zip(in_process, [results[0], results[2]]):
         assert isinstance(got, RunOutcome), getattr(got, "error", None)
         assert not any(got.metrics["performance"]["stages_from_cache"].values())  # computed on the worker
-        assert _metrics_text(got) == _metrics_text(ref)
-        for f in sorted((ref.out_dir / "tables").glob("*.parquet")):
-            assert f.read_bytes() == (got.out_dir / "tables" / f.name).read_bytes(), f.name
+        assert_runs_agree(ref.out_dir, got.out_dir)
 
 
 def test_sweep_on_existing_cluster(cluster, tmp_path, tmp_path_factory):

@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
+from numeric import log_differences
 
 import fieldeval
 from fieldeval.commands import sim as sim_cli
@@ -547,9 +548,13 @@ def test_deterministic_bytes(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(SCENARIOS))
-def test_committed_sample_log_regenerates_bit_for_bit(tmp_path, name):
+def test_committed_sample_log_regenerates(tmp_path, name):
+    """The same messages as the committed log, as data (tests/numeric.py: numbers to 1e-6,
+    stamps to 1 us, frames by their pixels): bit for bit on the machine that wrote it, and
+    within those tolerances on another CPU, whose libm and SIMD loops differ in the last bits."""
     committed = REPO / "sample_logs" / f"{name}.mcap"
     if not committed.is_file():
         pytest.skip(f"{committed} is not present")
     simulate(name, tmp_path / f"{name}.mcap")
-    assert (tmp_path / f"{name}.mcap").read_bytes() == committed.read_bytes()
+    diff = log_differences(tmp_path / f"{name}.mcap", committed)
+    assert not diff, f"{committed} does not regenerate: " + "; ".join(diff[:5])

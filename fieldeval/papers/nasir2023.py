@@ -36,8 +36,7 @@ def build(out_dir: Path, logs: list[str] | None, runs_dir: Path, progress: bool,
              else "the log(s) " + ", ".join(p.name for p in chosen.values()))
     written = list(write_table(tables["summary"], SUMMARY_COLUMNS, out_dir, "summary",
                                caption=f"Targeted spraying of {which}: correct spray, coverage, saving versus "
-                                       f"uniform spray, detection. {SUMMARY_NOTE}",
-                               float_digits={"*": 3}).values())
+                                       f"uniform spray, detection. {SUMMARY_NOTE}").values())
     say(progress, "boom hydraulics (Nasir Tables 4, 6, 7 and Fig 12) ...")
     written += write_hydraulics_tables(out_dir)  # tables 4, 6, 7, fig 12 (and a tables.json we replace)
     tables.update(hydraulics_tables())
@@ -103,15 +102,14 @@ def write_hydraulics_tables(out_dir: str | Path) -> list[Path]:
     t = hydraulics_tables()
     spec = {
         "table4": (TABLE4_COLUMNS, "Pressure-flow response for open solenoid valves (simulated boom, 20 psi; "
-                                   "Nasir et al. 2023 Table 4).", {"*": 3, "pwm": 1, "pressure_psi": 2}),
+                                   "Nasir et al. 2023 Table 4)."),
         "table6": (TABLE6_COLUMNS, "Objective functions of the pressure control (Fig 12 test, 2 valves closed; "
-                                   "e in psi, t in s; Nasir et al. 2023 Table 6).", {"*": 3}),
-        "table7": (TABLE7_COLUMNS, "Start-up step of the pressure control with the ISE (Nasir et al. 2023 Table 7).",
-                   {"*": 3}),
+                                   "e in psi, t in s; Nasir et al. 2023 Table 6)."),
+        "table7": (TABLE7_COLUMNS, "Start-up step of the pressure control with the ISE (Nasir et al. 2023 Table 7)."),
     }
     written: list[Path] = []
-    for name, (cols, caption, digits) in spec.items():
-        written += write_table(t[name], cols, out, name, caption=caption, float_digits=digits).values()
+    for name, (cols, caption) in spec.items():
+        written += write_table(t[name], cols, out, name, caption=caption).values()
     written.append(plot_fig12(out / "fig12_pressure.png"))
     written.append(write_tables_json(t, out / "tables.json"))
     return written

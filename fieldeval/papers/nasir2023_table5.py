@@ -64,14 +64,14 @@ def write_table5(logs: dict[str, Path], out_dir: Path, timings: bool = False) ->
         section = load_pipeline(pipeline_for_log(log, None)).detect.to_dict()
     rows, fps_rows = table5_rows(paths, section, fps=timings)
     n = len(paths)
-    written = list(write_table(rows, COLUMNS, out_dir, "table5", float_digits={"*": 3},
+    written = list(write_table(rows, COLUMNS, out_dir, "table5",
                                caption=f"Detector performance on the frames of {n} log(s) (Nasir et al. 2023, "
                                        "Table 5): IoU 0.5, truncated boxes ignored; F1 at each detector's "
                                        "operating confidence; precision, recall, f1, map50 (mAP@50) and "
                                        "map50_95 (mAP@50:95): docs/metrics.md.").values())
     if not timings:
         return rows, written
-    written += write_table(fps_rows, FPS_COLUMNS, out_dir, "table5_fps", float_digits={"*": 1},
+    written += write_table(fps_rows, FPS_COLUMNS, out_dir, "table5_fps",
                            caption="Detector speed, frames per second end to end, single process "
                                    "(wall clock: differs between runs and machines).").values()
     return rows, written

@@ -83,9 +83,7 @@ def build(out_dir: Path, logs: list[str] | None, runs_dir: Path, progress: bool,
                "table1_vs_paper": COMPARISON_COLUMNS, "summary": SUMMARY_COLUMNS}
     written: list[Path] = []
     for name, rows in tables.items():
-        digits = {"*": 1, "correct_rate": 3, "saving": 3, "precision": 3, "recall": 3, "f1": 3,
-                  "full_coverage_rate": 3, "correct_rate_ci95": 3}
-        written += write_table(rows, columns[name], out_dir, name, caption=captions[name], float_digits=digits).values()
+        written += write_table(rows, columns[name], out_dir, name, caption=captions[name]).values()
     written.append(write_tables_json(tables, out_dir / "tables.json"))
 
     flows = {}
@@ -126,8 +124,7 @@ def deposition_sweep(out_dir: Path, tables: dict[str, list[dict]]) -> list[Path]
                                caption="Deposition rate xi (Eq 20: fraction of the sprayed mass that landed on "
                                        "the plant) and c_v (Eq 21-22: coefficient of variation of the deposit over "
                                        "the plant) by spray height and droplets per step, mean and standard "
-                                       f"deviation over 10 repeats (Zhou et al. 2021, Fig 11; {GLOSSARY}).",
-                               float_digits={"*": 3, "height_m": 1}).values())
+                                       f"deviation over 10 repeats (Zhou et al. 2021, Fig 11; {GLOSSARY}).").values())
     written += [p for p in write_outputs(rows, out_dir, spec).values() if p.suffix == ".png"]
     written.append(write_tables_json(tables, out_dir / "tables.json"))
     return written

@@ -23,6 +23,7 @@ from ..spray.flight import PLANT, Landing
 from ..spray.hits import CloudIndex
 from ..spray.sweep import ROW_FIELDS, SweepSpec, index_for, pass_rng, simulate_pass
 from .figures import finish
+from .tables import rounded_rows
 
 
 def save(fig: Figure, path: str | Path, dpi: int = 110) -> Path:
@@ -208,7 +209,8 @@ def write_outputs(rows: list[dict], out_dir: str | Path, spec: SweepSpec = Sweep
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths: dict[str, Path] = {}
-    lines = [",".join(ROW_FIELDS)] + [",".join(_csv_cell(row.get(k)) for k in ROW_FIELDS) for row in rows]
+    cells = rounded_rows([{k: row.get(k) for k in ROW_FIELDS} for row in rows])   # what the repeats support
+    lines = [",".join(ROW_FIELDS)] + [",".join(_csv_cell(row[k]) for k in ROW_FIELDS) for row in cells]
     paths["csv"] = atomic_write_text(out / "spray_sweep.csv", "\n".join(lines) + "\n")
     paths["fig11_sweep"] = save(sweep_figure(rows), out / "fig11_sweep.png")
     paths["fig11_height"] = save(height_figure(rows), out / "fig11_height.png")

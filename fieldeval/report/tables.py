@@ -1,8 +1,10 @@
 """Paper-style tables: one list of row dicts written as Markdown, LaTeX (booktabs) and CSV.
 
-Number formatting is deterministic: ints as digits, floats in Markdown/LaTeX with a fixed
-number of decimals (``-0.0`` printed as ``0.0``), floats in CSV as Python's shortest
-round-trip ``repr`` (so the CSV loses nothing), missing values (None, NaN) as ``n/a`` in
+Every float is rounded to the decimals its column's measurement supports
+(:data:`DECIMALS`, :func:`decimals_of`; docs/metrics.md, "Precision of the reports") in all
+four formats (Markdown, LaTeX, CSV, tables.json), so that last-bit differences between CPUs
+and library builds cannot change a committed table; metrics.json keeps full precision. Ints
+are written as digits, ``-0.0`` as ``0.0``, missing values (None, NaN) as ``n/a`` in
 Markdown/LaTeX and an empty CSV field. A 2-item list/tuple is an interval: ``[lo, hi]`` in
 Markdown/LaTeX, two CSV columns ``<col>_lo, <col>_hi``.
 """
@@ -36,6 +38,20 @@ TABLE1_COLUMNS = ["experiment", "plants", "shared_band_plants", "n", "AE", "ME",
                   "ci80_lo", "ci80_hi", "ci95_lo", "ci95_hi"]
 COMPARISON_COLUMNS = ["experiment", "statistic", "paper_mm", "measured_mm", "difference_mm"]
 _TABLE1_STATS = ["AE", "ME", "RMSE", "ci80_lo", "ci80_hi", "ci95_lo", "ci95_hi"]
+
+#: Decimals a reported figure keeps, by column name (docs/metrics.md, "Precision of the
+#: reports"); columns not named here go by their unit suffix (:data:`DECIMALS_BY_SUFFIX`).
+DECIMALS: dict[str, int] = {
+    **dict.fromkeys(_TABLE1_STATS, 1),                       # Zhou Table 1, mm
+    **dict.fromkeys(["correct_rate", "correct_rate_ci95", "full_coverage_rate", "saving", "precision", "recall",
+                     "f1", "map50", "map50_95", "mean_iou", "deposition_rate", "deposition_rate_std", "cv",
+                     "cv_std"], 4),                          # fractions
+    **dict.fromkeys(["ISE", "IAE", "ITSE", "ITAE"], 3),      # Nasir Tables 6-7, psi^2 s, psi s, ...
+    "pwm": 1,                                                # Nasir's 0..255 duty scale
+    "fps": 1,
+}
+#: Decimals by unit suffix: 0.1 mm, 1 ms, 1 mm, 0.1 mL, 1 mL/min, 0.01 psi, 0.01 %.
+DECIMALS_BY_SUFFIX: dict[str, int] = {"_mm": 1, "_s": 3, "_m": 3, "_l": 4, "_lpm": 3, "_psi": 2, "_pct": 2}
 _WHICH = {"pooled": "pooled_mm", "d_u": "d_u_mm", "d_l": "d_l_mm"}
 _MISSING = "n/a"
 _TEX_ESCAPES = {
@@ -56,6 +72,35 @@ def _is_missing(v: Any) -> bool:
 
 def _is_interval(v: Any) -> bool:
     return isinstance(v, (list, tuple)) and len(v) == 2
+
+
+def decimals_of(column: str) -> int:
+    """The decimals a float in ``column`` is reported with (:data:`DECIMALS`, else by its unit
+    suffix); FieldevalError for a float column that declares neither (a new column must say
+    what precision its measurement supports)."""
+    if column in DECIMALS:
+        return DECIMALS[column]
+    for suffix, digits in DECIMALS_BY_SUFFIX.items():
+        if column.endswith(suffix):
+            return digits
+    raise FieldevalError(f"table column {column!r} holds floats but declares no precision: name it in "
+                         "fieldeval.report.tables.DECIMALS or give it a unit suffix of DECIMALS_BY_SUFFIX")
+
+
+def _rounded(v: Any, column: str) -> Any:
+    if _is_interval(v):
+        return [_rounded(x, column) for x in v]
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, numbers.Real) or isinstance(v, numbers.Integral):
+        return v
+    f = float(v)
+    if not math.isfinite(f):
+        return f
+    return round(f, decimals_of(column)) + 0.0          # + 0.0: -0.0 -> 0.0
+
+
+def rounded_rows(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """``rows`` with every float rounded to its column's :func:`decimals_of` (intervals item by item)."""
+    return [{k: _rounded(v, k) for k, v in r.items()} for r in rows]
 
 
 def _fmt_scalar(v: Any, digits: int, csv_mode: bool) -> str:
@@ -82,10 +127,10 @@ def _fmt_cell(v: Any, digits: int) -> str:
     return _fmt_scalar(v, digits, False)
 
 
-def _digits_for(col: str, float_digits: int | Mapping[str, int]) -> int:
-    if isinstance(float_digits, Mapping):
-        return int(float_digits.get(col, float_digits.get("*", 1)))
-    return int(float_digits)
+def _digits_if_float(v: Any, column: str) -> int:
+    floats = v if _is_interval(v) else [v]
+    is_float = any(isinstance(x, numbers.Real) and not isinstance(x, (numbers.Integral, np.bool_)) for x in floats)
+    return decimals_of(column) if is_float else 0
 
 
 def _cell_values(rows: Sequence[Mapping[str, Any]], columns: Sequence[str], stem: str) -> list[list[Any]]:
@@ -154,20 +199,19 @@ def _csv(columns: Sequence[str], values: list[list[Any]]) -> str:
 
 
 def write_table(rows: Sequence[Mapping[str, Any]], columns: Sequence[str], out_dir: str | Path, stem: str, *,
-                caption: str, float_digits: int | Mapping[str, int] = 1,
-                headers: Mapping[str, str] | None = None) -> dict[str, Path]:
+                caption: str, headers: Mapping[str, str] | None = None) -> dict[str, Path]:
     """Write ``stem.md`` (GitHub Markdown), ``stem.tex`` (booktabs ``tabular`` in a ``table``
     with the caption, LaTeX-escaped) and ``stem.csv`` (plain, ``.`` decimal, no index) to
-    ``out_dir``, each atomically. ``float_digits``: decimals in md/tex, one number or a
-    per-column mapping (key ``"*"`` = default, else 1). ``headers``: display names for
-    md/tex (CSV keeps the column keys). Returns ``{"md": path, "tex": path, "csv": path}``.
+    ``out_dir``, each atomically, every float rounded to its column's :func:`decimals_of`.
+    ``headers``: display names for md/tex (CSV keeps the column keys). Returns ``{"md":
+    path, "tex": path, "csv": path}``.
     """
     if not columns:
         raise FieldevalError(f"table {stem}: no columns given")
-    values = _cell_values(rows, columns, stem)
+    values = _cell_values(rounded_rows(rows), columns, stem)
     header = [str((headers or {}).get(c, c)) for c in columns]
     numeric = [_numeric_column([r[j] for r in values]) for j in range(len(columns))]
-    cells = [[_fmt_cell(v, _digits_for(c, float_digits)) for v, c in zip(r, columns)] for r in values]
+    cells = [[_fmt_cell(v, _digits_if_float(v, c)) for v, c in zip(r, columns)] for r in values]
     out = Path(out_dir)
     return {
         "md": atomic_write_text(out / f"{stem}.md", _markdown(header, cells, numeric, caption)),
@@ -271,5 +315,6 @@ def run_summary_rows(metrics_by_experiment: Mapping[str, Mapping[str, Any]]) -> 
 
 
 def write_tables_json(tables: Mapping[str, Sequence[Mapping[str, Any]]], path: str | Path) -> Path:
-    """``tables.json``: ``{table name: [row objects]}`` as canonical JSON (sorted keys, NaN -> null)."""
-    return write_json(path, {str(k): [dict(r) for r in v] for k, v in tables.items()})
+    """``tables.json``: ``{table name: [row objects]}`` as canonical JSON (sorted keys, NaN -> null),
+    floats rounded as in the tables (:func:`rounded_rows`)."""
+    return write_json(path, {str(k): rounded_rows(v) for k, v in tables.items()})

@@ -35,8 +35,6 @@ from .registry import flatten_metrics
 
 SUMMARY_COLUMNS = ["experiment", "n_targets", "n_not_evaluated", "n_correct", "correct_rate", "correct_rate_ci95",
                    "full_coverage_rate", "n_stray_sprays", "saving", "precision", "recall", "f1"]
-DIGITS = {"*": 1, "correct_rate": 3, "saving": 3, "precision": 3, "recall": 3, "f1": 3, "full_coverage_rate": 3,
-          "correct_rate_ci95": 3}
 
 
 def group_runs(runs: Sequence[Run], group_by: str | None) -> dict[str, list[Run]]:
@@ -146,7 +144,7 @@ def write_report(specs: Sequence[str], out: str | Path, *, group_by: str | None 
         cap = cap_summary if name == "summary" else cap1 + {"table1": " d_u and d_l pooled.",
                                                              "table1_d_u": " d_u (leading edge).",
                                                              "table1_d_l": " d_l (trailing edge)."}[name]
-        written += write_table(rows, cols, out, name, caption=cap, float_digits=DIGITS).values()
+        written += write_table(rows, cols, out, name, caption=cap).values()
     written.append(write_tables_json(tables, out / "tables.json"))
     written += write_figures({label: _deviations(g) for label, g in groups.items()}, out, group_by)
     return written
