@@ -155,6 +155,9 @@ def load_pipeline(path: str | Path, overrides: Mapping[str, Any] | None = None) 
     for section in ("schedule", "actuate"):
         if "valve_fit" in cfg[section]:
             cfg[section].update(_timing_from_fit(path, text, section, cfg[section].pop("valve_fit")))
+    for key in ("plants", "stains"):
+        if cfg["survey"].get(key):
+            cfg["survey"].update(_resolve_survey_file(path, text, key, cfg["survey"][key]))
     return Pipeline.from_dict(cfg, source=str(path), overrides=set_items)
 
 
@@ -172,10 +175,11 @@ def apply_overrides(raw: dict[str, Any], items: tuple[tuple[str, Any], ...]) -> 
     return out
 
 
-def load_topics(path: str | Path) -> dict[str, str]:
-    """Role -> topic from the ``[topics]`` table of a pipeline file, or of a file that holds
-    only ``[topics]`` (a topic map for ``fieldeval inspect``), checked against the same schema
-    as a whole pipeline's; roles it does not name keep the defaults."""
+def load_topics(path: str | Path) -> dict[str, Any]:
+    """Role -> topic (or binding table, as the file spells it) from the ``[topics]`` table of a
+    pipeline file, or of a file that holds only ``[topics]`` (a topic map for ``fieldeval
+    inspect``), checked against the same schema as a whole pipeline's; roles it does not name
+    keep the defaults."""
     path = require_regular_file(path, "pipeline file")
     text = _read_text(path, f"pipeline file {path}")
     try:
@@ -228,6 +232,26 @@ def _resolve_model(pipeline: Path, text: str, detect: dict) -> dict[str, str]:
         raise FieldevalError(f"{where}: model file {found} cannot be read "
                              f"({exc.strerror or type(exc).__name__})") from None
     return {"model": str(found.resolve()), "model_sha256": sha}
+
+
+def _resolve_survey_file(pipeline: Path, text: str, key: str, name: str) -> dict[str, str]:
+    """``[survey].plants`` / ``.stains`` as an absolute path plus its sha256 (``plants_sha256``),
+    so the read stage's cache key changes with the file's content; a relative path is relative
+    to the pipeline file (``fieldeval run --survey-plants`` passes absolute ones)."""
+    from .io import file_sha256
+
+    where = f"{pipeline}:{_line_of(text, ['survey', key]) or _line_of(text, ['survey']) or ''}".rstrip(":")
+    where = f"{where}: [survey].{key}"
+    given = Path(name)
+    found = given if given.is_absolute() else pipeline.parent / given
+    try:
+        require_regular_file(found, f"{where}: survey file")
+        sha = file_sha256(found)
+    except FieldevalError as exc:
+        raise FieldevalError(str(exc) if str(exc).startswith(where) else f"{where}: {exc}") from None
+    except OSError as exc:
+        raise FieldevalError(f"{where}: survey file {found} cannot be read ({exc.strerror or type(exc).__name__})") from None
+    return {key: str(found.resolve()), f"{key}_sha256": sha}
 
 
 def _timing_from_fit(pipeline: Path, text: str, section: str, fit_file: str) -> dict[str, float]:

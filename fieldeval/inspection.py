@@ -9,6 +9,7 @@ Roles are checked against the ``[topics]`` of, in this order: the ``topics`` arg
 from __future__ import annotations
 
 import math
+import re
 import warnings
 from collections.abc import Mapping
 from pathlib import Path
@@ -16,12 +17,15 @@ from typing import Any
 
 from .config import load_topics
 from .errors import FieldevalError
+from .logs.bindings import resolve
+from .logs.identify import RoleDraft, identify_roles, toml_string, toml_value
 from .logs.reader import LogDamageWarning, iso_ns, open_log
 from .logs.roles import DEFAULT_TOPICS, ROLE_TYPES, role_problem, topic_stats
 from .resources import shipped_pipeline
+from .sections import BINDABLE_ROLES
 
 
-def pipeline_topics(path: str | Path) -> dict[str, str]:
+def pipeline_topics(path: str | Path) -> dict[str, Any]:
     """The ``[topics]`` table of a pipeline file, or of a file holding only ``[topics]`` (a
     topic map), read by :func:`fieldeval.config.load_topics`; roles it does not name keep the
     defaults."""
@@ -66,11 +70,21 @@ def inspect_log(path: str | Path, topics: Mapping[str, str] | None = None,
             known = log.topics()
             roles = {}
             for role in ROLE_TYPES:
-                topic = bound[role]
+                value = bound[role]
+                topic = value if isinstance(value, str) else (value.get("topic") or value["topics"][0])
                 problem = role_problem(log, bound, role)
-                status = "found" if problem is None else ("missing" if topic not in known else "wrong type")
+                status = "found" if problem is None else ("missing" if topic not in known else
+                                                          "wrong type" if isinstance(value, str) else "does not fit")
                 roles[role] = {"topic": topic, "status": status,
                                "type": known[topic].msgtype if topic in known else None}
+                if role in BINDABLE_ROLES and problem is None:     # how the role is read
+                    try:
+                        roles[role]["binding"] = resolve(log, value, role).describe()
+                    except FieldevalError as exc:
+                        status, problem = "does not fit", str(exc)
+                        roles[role].update(status=status)
+                if status == "does not fit":
+                    roles[role]["problem"] = problem
             start, end = log.start_ns, log.end_ns
             out = {
                 "file": str(log.path), "format": log.format, "size_bytes": log.size_bytes,
@@ -134,7 +148,8 @@ def format_inspection(d: Mapping[str, Any]) -> str:
     rw = max(len(r) for r in d["roles"])
     tw = max(len(v["topic"]) for v in d["roles"].values())
     for role, v in d["roles"].items():
-        extra = f" ({v['type']})" if v["status"] == "wrong type" else ""
+        extra = f" ({v['type']})" if v["status"] == "wrong type" else f": {v['binding']}" if v.get("binding") else \
+            f": {v['problem']}" if v.get("problem") else ""
         lines.append(f"  {role.ljust(rw)}  {v['topic'].ljust(tw)}  {v['status']}{extra}")
     report = d.get("damage_report") or {}
     if d["damage"]:
@@ -149,3 +164,142 @@ def format_inspection(d: Mapping[str, Any]) -> str:
         lines.append("damage    none found")
     lines += [f"note      {n}" for n in report.get("notes", []) if not n.startswith("channel records")]
     return "\n".join(lines) + "\n"
+
+
+# --------------------------------------------------------------------------------------
+# fieldeval inspect LOG --draft-pipeline OUT.toml --like BASE.toml
+
+def _comment_text(text: str) -> str:
+    """``text`` safe on one TOML comment line (control characters shown escaped)."""
+    return "".join(f"\\x{ord(c):02x}" if ord(c) < 0x20 or ord(c) == 0x7F else c for c in text)
+
+
+_HEADER = re.compile(r"^\s*\[\s*([A-Za-z0-9_-]+)\s*\]\s*(#.*)?$")
+
+
+def _sections(lines: list[str]) -> list[tuple[str | None, int, int]]:
+    """(section name, first line, end line) of a TOML text's top-level tables; the preamble is
+    None. Comment lines attached to a header (no blank line between) belong to its section."""
+    heads = [(i, m.group(1)) for i, ln in enumerate(lines) if (m := _HEADER.match(ln))]
+    starts = []
+    for i, name in heads:
+        j = i
+        while j > 0 and lines[j - 1].lstrip().startswith("#"):
+            j -= 1
+        starts.append((name, j))
+    out, prev_name, prev = [], None, 0
+    for name, j in starts:
+        j = max(j, prev)
+        out.append((prev_name, prev, j))
+        prev_name, prev = name, j
+    out.append((prev_name, prev, len(lines)))
+    return out
+
+
+def _with_absolute_paths(lines: list[str], section: str, base: Path, out: Path) -> list[str]:
+    """Relative file names that BASE resolves next to itself (detect.model, valve_fit), made
+    absolute when the draft lives in another folder."""
+    keys = {"detect": ("model",), "schedule": ("valve_fit",), "actuate": ("valve_fit",)}.get(section, ())
+    if not keys or base.parent.resolve() == out.parent.resolve():
+        return lines
+    pattern = re.compile(r"^(\s*(" + "|".join(keys) + r")\s*=\s*)(\"([^\"\\]*)\"|'([^']*)')(.*)$")
+    result = []
+    for ln in lines:
+        m = pattern.match(ln)
+        name = (m.group(4) if m.group(4) is not None else m.group(5)) if m else None
+        if name and not Path(name).is_absolute() and (base.parent / name).is_file():
+            ln = f"{m.group(1)}{toml_string(str((base.parent / name).resolve()))}{m.group(6)}"
+        result.append(ln)
+    return result
+
+
+def draft_pipeline_text(log_path: str | Path, like: str | Path, out: str | Path) -> tuple[str, list[RoleDraft]]:
+    """The text of a drafted pipeline for ``log_path`` (see :func:`write_draft_pipeline`) and its roles."""
+    from .config import load_pipeline
+    from .resources import resolve_pipeline_path
+
+    base_path = resolve_pipeline_path(str(like))
+    base = load_pipeline(base_path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", LogDamageWarning)
+        with open_log(log_path, salvage=True) as log:
+            drafts = identify_roles(log, base)
+            log_name = Path(log.path).name
+    topics = ["[topics]",
+              f"# Bound by `fieldeval inspect --draft-pipeline` from the message types and shapes in {_comment_text(log_name)};",
+              "# a role left out keeps its default topic (docs/conventions.md), absent from this log unless named so."]
+    for d in drafts:
+        topics.append(f"# {d.role}: {_comment_text(d.why)}" if d.bound else f"# {d.role}: NOT BOUND: {_comment_text(d.why)}")
+        if d.bound:
+            topics.append(f"{d.role} = {toml_value(d.value)}")
+        topics += [f"# {line}" for line in d.ready]
+    lines = base_path.read_text(encoding="utf-8").splitlines()
+    body: list[str] = []
+    placed = False
+    for name, a, b in _sections(lines):
+        chunk = lines[a:b]
+        if name == "topics":
+            chunk = topics + [""]
+            placed = True
+        elif name == "survey":
+            chunk = ["# BASE's [survey] is of its own field run, left out: give this log's with",
+                     "# `fieldeval run --survey-plants FILE --survey-stains FILE` or a [survey] section here.", ""]
+        elif name == "pipeline":
+            chunk = [re.sub(r"^(\s*name\s*=\s*).*$", lambda m: m.group(1) + toml_string(
+                f"{Path(log_name).stem} (draft like {base.info.name})"), ln) for ln in chunk]
+        chunk = _with_absolute_paths(chunk, name or "", base_path, Path(out))
+        body += chunk
+        if name == "pipeline" and not placed and "[topics]" not in "\n".join(lines):
+            body += topics + [""]
+            placed = True
+    head = [f"# Drafted by `fieldeval inspect {_comment_text(log_name)} --draft-pipeline {_comment_text(Path(out).name)} "
+            f"--like {_comment_text(base_path.name)}`:",
+            f"# [topics] from the log; every other section as in {_comment_text(str(base_path))}",
+            "# (rig, timing, detector). Check each [topics] comment before trusting a run.", ""]
+    return "\n".join(head + body).rstrip("\n") + "\n", drafts
+
+
+def write_draft_pipeline(log_path: str | Path, out: str | Path, like: str | Path,
+                         force: bool = False) -> list[RoleDraft]:
+    """``fieldeval inspect LOG --draft-pipeline OUT --like BASE``: a pipeline that starts from
+    BASE (its rig, timing and detector: every section but ``[topics]`` as BASE spells it,
+    comments included; BASE's ``[survey]`` left out) and binds every role it can identify from
+    the log's types and shapes: exactly one image topic -> frames; one CameraInfo (or the one
+    beside the frames); one JointState with BASE's wheel joints, else one Odometry,
+    TwistStamped or NavSatFix -> wheels with its default adapter; one FluidPressure -> pressure;
+    one ValveCommand, else one multi-array whose first message is as long as BASE's nozzle list
+    -> valves per_nozzle; ground-truth JSON topics by their schema. Each role gets a comment:
+    why it was bound, or why not, with lines ready to uncomment; a unit the type does not state
+    is never guessed. The file is checked with :func:`fieldeval.config.load_pipeline` before it
+    is put in place atomically; an existing OUT is an error unless ``force``."""
+    import os
+
+    from .config import load_pipeline
+    from .io import unique_name, write_new_file
+
+    out = Path(out)
+    if out.exists() and not force:
+        raise FieldevalError(f"--draft-pipeline {out}: the file exists; pass --force to replace it")
+    if out.exists() and not out.is_file():
+        raise FieldevalError(f"--draft-pipeline {out}: is not a regular file")
+    if not out.parent.is_dir():
+        raise FieldevalError(f"--draft-pipeline {out}: folder {out.parent} does not exist")
+    text, drafts = draft_pipeline_text(log_path, like, out)
+    tmp = out.with_name(unique_name(f".{out.name}") + ".toml")
+    try:
+        write_new_file(tmp, text.encode("utf-8"), fsync=True)
+        try:
+            load_pipeline(tmp)
+        except FieldevalError as exc:
+            raise FieldevalError(f"the drafted pipeline does not load (a bug in the draft writer; BASE "
+                                 f"{like}): {exc}") from None
+        if force:
+            os.replace(tmp, out)
+        else:
+            try:
+                os.link(tmp, out)          # atomic, and never over a file that appeared meanwhile
+            except FileExistsError:
+                raise FieldevalError(f"--draft-pipeline {out}: the file exists; pass --force to replace it") from None
+    finally:
+        tmp.unlink(missing_ok=True)
+    return drafts

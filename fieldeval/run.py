@@ -25,6 +25,7 @@ from . import __version__
 from .config import load_pipeline
 from .errors import FieldevalError
 from .io import file_sha256, to_jsonable, write_json, write_parquet
+from .logs.bindings import check_bindings
 from .logs.reader import open_log
 from .metrics import METRICS_SCHEMA_ID, validate_metrics
 from .outputs import output_cache_folder, replace_folder
@@ -112,6 +113,7 @@ def run_log(log_path: str | Path, out_dir: str | Path, *, pipeline: str | None =
     with open_log(log_path, salvage=salvage) as log:
         pipe_path = pipeline_for_log(log, pipeline)
         cfg = load_pipeline(pipe_path, overrides)
+        check_bindings(log, cfg.topics.to_dict(), cfg.rig.n_nozzles)   # before any stage, cached or not
         log_sha = file_sha256(log_path)
         with detect_workers.frame_workers(frame_workers):
             result = run_stages(STAGES, log=log, log_key=log_sha, cfg=cfg, cache_dir=cache, progress=progress)

@@ -50,6 +50,8 @@ class Section:
 
 
 def _plain(value: Any) -> Any:
+    if isinstance(value, Binding):
+        return value.to_dict()
     return list(value) if isinstance(value, tuple) else value
 
 
@@ -62,19 +64,62 @@ class PipelineInfo(Section):
     description: str | None = None
 
 
+#: Roles whose ``[topics]`` value may be a binding table (:class:`Binding`) instead of a topic.
+BINDABLE_ROLES: tuple[str, ...] = ("wheels", "pressure", "valves")
+
+
+@dataclass(frozen=True)
+class Binding:
+    """A role bound by an inline table of ``[topics]`` (docs/conventions.md): its ``topic``
+    (valves ``encoding = "per_topic"``: ``topics``, one per nozzle), the message ``type`` the
+    log must carry, the ``field`` path, and the adapter's ``quantity`` / ``unit`` /
+    ``encoding``; ``None`` where the table is silent. :mod:`fieldeval.logs.bindings` checks
+    it against a log and reads it."""
+
+    role: str
+    topic: str | None = None
+    topics: tuple[str, ...] | None = None
+    type: str | None = None
+    field: str | None = None
+    quantity: str | None = None
+    unit: str | None = None
+    encoding: str | None = None
+
+    @property
+    def all_topics(self) -> tuple[str, ...]:
+        return self.topics if self.topics else (self.topic,) if self.topic else ()
+
+    def to_dict(self) -> dict[str, Any]:
+        """The table as the pipeline file spells it (unset keys left out; no ``role``)."""
+        return {f.name: _plain(getattr(self, f.name)) for f in dataclasses.fields(self)
+                if f.name != "role" and getattr(self, f.name) is not None}
+
+
 @dataclass(frozen=True)
 class Topics(Section):
+    """Role -> topic, or for :data:`BINDABLE_ROLES` a :class:`Binding`."""
+
     key: ClassVar[str] = "topics"
     frames: str = DEFAULT_TOPICS["frames"]
     camera_info: str = DEFAULT_TOPICS["camera_info"]
-    wheels: str = DEFAULT_TOPICS["wheels"]
-    pressure: str = DEFAULT_TOPICS["pressure"]
+    wheels: str | Binding = DEFAULT_TOPICS["wheels"]
+    pressure: str | Binding = DEFAULT_TOPICS["pressure"]
     pump: str = DEFAULT_TOPICS["pump"]
-    valves: str = DEFAULT_TOPICS["valves"]
+    valves: str | Binding = DEFAULT_TOPICS["valves"]
     gt_plants: str = DEFAULT_TOPICS["gt_plants"]
     gt_boxes: str = DEFAULT_TOPICS["gt_boxes"]
     gt_pose: str = DEFAULT_TOPICS["gt_pose"]
     gt_stains: str = DEFAULT_TOPICS["gt_stains"]
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> Topics:
+        return cls(**{k: Binding(role=k, **{n: tuple(x) if isinstance(x, list) else x for n, x in v.items()})
+                      if isinstance(v, dict) else v for k, v in values.items()})
+
+    def topic(self, role: str) -> str:
+        """The topic of ``role`` (of a per-topic valve binding: its first topic)."""
+        value = getattr(self, role)
+        return value.all_topics[0] if isinstance(value, Binding) else value
 
 
 @dataclass(frozen=True)
@@ -195,9 +240,24 @@ class Evaluate(Section):
     command_tolerance_s: float = 0.05
 
 
+@dataclass(frozen=True)
+class Survey(Section):
+    """Ground truth from a field survey (fieldeval/logs/survey.py): CSV or JSON files of the
+    surveyed plants and the measured stains, in the field frame whose origin is the nozzle
+    line at the first travel sample (``boom_start_y_m``) and the boom centre (``boom_x_m``)."""
+
+    key: ClassVar[str] = "survey"
+    plants: str | None = None
+    stains: str | None = None
+    boom_start_y_m: float = 0.0
+    boom_x_m: float = 0.0
+    plants_sha256: str | None = None   # set by the loader: each file's sha256 enters the read stage's cache key
+    stains_sha256: str | None = None
+
+
 #: Section classes in data-flow order (the order of a pipeline file).
 SECTIONS: tuple[type[Section], ...] = (PipelineInfo, Topics, Rig, Detect, Localize, Register, Schedule, Actuate,
-                                       Deposition, Control, Evaluate)
+                                       Deposition, Control, Evaluate, Survey)
 SECTION_NAMES: tuple[str, ...] = tuple(c.key for c in SECTIONS)
 _ATTR = {"pipeline": "info"}  # the [pipeline] section is Pipeline.info
 
@@ -243,6 +303,7 @@ class Pipeline:
     deposition: Deposition = field(default_factory=Deposition)
     control: Control = field(default_factory=Control)
     evaluate: Evaluate = field(default_factory=Evaluate)
+    survey: Survey = field(default_factory=Survey)
     source: str = ""
     overrides: tuple[tuple[str, Any], ...] = ()
 

@@ -69,7 +69,7 @@ DAMAGE = {
                       "_index.json is not valid JSON"),
     "old-style index": (lambda f: (f / "_index.json").write_text('{"pressure": "parquet"}'),
                         "_index.json is not a fieldeval/cache-entry/1 index"),
-    "missing file": (lambda f: (f / "wheels.parquet").unlink(), "wheels.parquet is missing"),
+    "missing file": (lambda f: (f / "travel.parquet").unlink(), "travel.parquet is missing"),
     "parquet that fails to load": (lambda f: ((f / "pump.parquet").write_bytes(b"PAR1 not really PAR1"),
                                               rehash(f, "pump")), "an output fails to load"),
     "file replaced by a folder": (lambda f: ((f / "valves.parquet").unlink(), (f / "valves.parquet").mkdir()),

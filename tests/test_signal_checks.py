@@ -112,12 +112,20 @@ def _without(df: pd.DataFrame, rows) -> pd.DataFrame:
     return df.drop(index=list(rows)).reset_index(drop=True)
 
 
+def _travel(wheels: pd.DataFrame) -> pd.DataFrame:
+    """The read stage's travel for written wheel angles (docs/conventions.md, odometry frame):
+    (mean of left and right - its first value) x [rig].wheel_radius_m."""
+    angle = (wheels["left_rad"].to_numpy() + wheels["right_rad"].to_numpy()) / 2
+    return pd.DataFrame({"t_ns": wheels["t_ns"].to_numpy(np.int64), "s_m": (angle - angle[0]) * CFG.rig.wheel_radius_m})
+
+
 def test_clean_tiny_log_drops_nothing(tmp_path):
     tiny = make_tiny_log(20)
     out = _read(tiny, tmp_path / "t.mcap")
     assert out["signal_checks"] == {}
-    for role in ("wheels", "pressure", "pump", "valves", "gt_pose"):
+    for role in ("pressure", "pump", "valves", "gt_pose"):
         pd.testing.assert_frame_equal(out[role], tiny.tables[role])
+    pd.testing.assert_frame_equal(out["travel"], _travel(tiny.tables["wheels"]))
 
 
 def test_wheel_stamp_back_one_second_epoch_zero_and_nan(tmp_path):
@@ -133,7 +141,7 @@ def test_wheel_stamp_back_one_second_epoch_zero_and_nan(tmp_path):
     out = _read(tiny, tmp_path / "w.mcap")
     assert out["signal_checks"] == {WHEELS: {"non_finite": 1, "stamp_jumped_ahead": 1,
                                              "stamp_outside_log": 1, "stamp_went_back": 1}}
-    pd.testing.assert_frame_equal(out["wheels"], _without(truth, [40, 60, 70]))
+    pd.testing.assert_frame_equal(out["travel"], _travel(_without(truth, [40, 60, 70])))
 
 
 def test_sixty_repeated_wheel_stamps_keep_the_first(tmp_path):
@@ -143,7 +151,7 @@ def test_sixty_repeated_wheel_stamps_keep_the_first(tmp_path):
         _restamp(e, _stamp_of(ev[20]))
     out = _read(tiny, tmp_path / "r.mcap")
     assert out["signal_checks"] == {WHEELS: {"stamp_repeated": 60}}
-    pd.testing.assert_frame_equal(out["wheels"], _without(tiny.tables["wheels"], range(21, 81)))
+    pd.testing.assert_frame_equal(out["travel"], _travel(_without(tiny.tables["wheels"], range(21, 81))))
 
 
 def test_wheel_clock_jumping_back_for_good(tmp_path):
@@ -157,7 +165,7 @@ def test_wheel_clock_jumping_back_for_good(tmp_path):
     out = _read(tiny, tmp_path / "j.mcap")
     assert out["signal_checks"] == {WHEELS: {"stamp_repeated": 1, "stamp_went_back": 49}}
     truth.loc[k:, "t_ns"] -= NS
-    pd.testing.assert_frame_equal(out["wheels"], _without(truth, range(k, k + 50)))
+    pd.testing.assert_frame_equal(out["travel"], _travel(_without(truth, range(k, k + 50))))
 
 
 def test_bad_pressure_samples_are_dropped_and_counted(tmp_path):

@@ -446,7 +446,8 @@ def test_sweep_is_seeded_row_independent_and_xi_falls_with_height(tmp_path):
         "deposit_maps",
     }
     table = pd.read_csv(paths["csv"])
-    np.testing.assert_allclose(table["deposition_rate"], [r["deposition_rate"] for r in rows], rtol=1e-15)
+    # the CSV keeps 4 decimals of a fraction (docs/metrics.md, "Precision of the reports")
+    np.testing.assert_allclose(table["deposition_rate"], [r["deposition_rate"] for r in rows], rtol=0, atol=5e-5)
     assert all(paths[k].stat().st_size > 10_000 for k in paths if k != "csv")
 
 

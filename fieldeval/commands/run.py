@@ -27,10 +27,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     registry = Path(args.registry) if args.registry else Path(args.out) / "runs.duckdb"
     if args.jobs < 1:
         raise FieldevalError(f"-j/--jobs must be at least 1, got {args.jobs}")
+    overrides = _survey_overrides(args, logs)
     if len(logs) == 1 and not args.scheduler:  # one log: errors propagate as one line, per-stage progress
         run = run_log(logs[0], outs[0], pipeline=args.pipeline, cache_dir=args.cache,
                       progress=None if args.quiet else _progress(logs[0].name), salvage=args.salvage,
-                      keep=[registry, registry.with_name(registry.name + ".wal")], frame_workers=args.jobs)
+                      keep=[registry, registry.with_name(registry.name + ".wal")], frame_workers=args.jobs,
+                      overrides=overrides)
         print(f"fieldeval run: {logs[0]} -> {outs[0]}/metrics.json, {run.pipeline_line()}", file=sys.stderr)
         (run_id,) = record_runs([run], registry)
         print(f"fieldeval run: registry {registry} (run {run_id})", file=sys.stderr)
@@ -59,6 +61,20 @@ def cmd_run(args: argparse.Namespace) -> int:
     if failed:
         print(f"fieldeval run: {failed} of {len(logs)} logs failed", file=sys.stderr)
     return 2 if failed else 0
+
+
+def _survey_overrides(args: argparse.Namespace, logs: list[Path]) -> dict[str, str]:
+    """``--survey-plants`` / ``--survey-stains`` as pipeline overrides ``survey.plants`` /
+    ``survey.stains`` (absolute paths: a relative one is relative to the current folder here,
+    not to the pipeline file), recorded like ``--set``. A survey is of one field run: one log."""
+    from ..inputs import require_regular_file
+
+    given = {key: value for key, value in (("plants", args.survey_plants), ("stains", args.survey_stains)) if value}
+    if given and (len(logs) != 1 or args.scheduler):
+        raise FieldevalError(f"--survey-{next(iter(given))} takes one log (a survey is of one field run); got "
+                             f"{len(logs)} logs" + (" and --scheduler" if args.scheduler else ""))
+    return {f"survey.{key}": str(require_regular_file(value, f"--survey-{key} file").resolve())
+            for key, value in given.items()}
 
 
 def _check_pipeline_arg(pipeline: str | None) -> None:
@@ -124,7 +140,9 @@ def add_subcommands(sub) -> None:
                               "  fieldeval run sample_logs/zhou2021_E3.mcap --out out/zhou2021_E3\n"
                               "  fieldeval run sample_logs/*.mcap --out out -j 2\n"
                               "  fieldeval run my_bag/ --pipeline pipelines/zhou2021.toml --out out/my_bag\n"
-                              "  fieldeval run cut.mcap --salvage --out out/cut")
+                              "  fieldeval run cut.mcap --salvage --out out/cut\n"
+                              "  fieldeval run my_bag/ --pipeline draft.toml --survey-plants plants.csv "
+                              "--survey-stains stains.csv --out out/my_bag")
     p.add_argument("logs", nargs="+", metavar="LOG", help="MCAP file, ROS 2 bag folder or ROS 1 .bag file")
     p.add_argument("--pipeline", help="pipeline file (default: the one the log names in its metadata)")
     p.add_argument("--out", default="out", help="output folder (default: %(default)s)")
@@ -145,6 +163,12 @@ def add_subcommands(sub) -> None:
                    help="evaluate a damaged MCAP log anyway: only the chunks that pass their checks are "
                         "read, and metrics.json records what was lost (without it a damaged log stops "
                         "with one line saying what is lost and what survives, exit status 2)")
+    p.add_argument("--survey-plants", metavar="FILE",
+                   help="ground truth from a field survey: the surveyed plants, CSV plant_id,x_min_m,x_max_m,y_min_m,"
+                        "y_max_m[,row] in the field frame (or a ground-truth JSON file); sets [survey].plants for "
+                        "this run (one log; it wins over ground truth in the log; docs/conventions.md)")
+    p.add_argument("--survey-stains", metavar="FILE",
+                   help="the measured stains, CSV nozzle,y_start_m,y_end_m (or JSON); sets [survey].stains")
     p.add_argument("-q", "--quiet", action="store_true", help="no per-stage progress")
     p.set_defaults(func=cmd_run)
 

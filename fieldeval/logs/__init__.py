@@ -19,7 +19,7 @@ _HOME = {
     **dict.fromkeys(["read_camera_info", "read_gt_pose", "read_pressure", "read_pump", "read_valves", "read_wheels"],
                     "signals"),
 }
-_SUBMODULES = ("ground_truth", "images", "roles", "signals")
+_SUBMODULES = ("adapters", "bindings", "ground_truth", "images", "roles", "signals")
 
 
 def __getattr__(name: str):
@@ -31,7 +31,7 @@ def __getattr__(name: str):
 
 
 __all__ = [
-    "DEFAULT_TOPICS", "FORMATS", "Frame", "Log", "LogDamageWarning", "TopicInfo", "detect_format",
+    "DEFAULT_TOPICS", "FORMATS", "Frame", "Log", "LogDamageWarning", "TopicInfo", "adapters", "bindings", "detect_format",
     "ground_truth", "images", "iso_ns", "iter_frames", "open_log", "read_camera_info", "read_gt_boxes",
     "read_gt_plants", "read_gt_pose", "read_gt_sidecar", "read_gt_stains", "read_pressure", "read_pump",
     "read_valves", "read_wheels", "require", "resolve_roles", "roles", "signals", "topic_stats",

@@ -9,26 +9,33 @@ from __future__ import annotations
 
 from array import array
 from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 import pandas as pd
 
 from ..errors import FieldevalError
-from ..sections import DEFAULT_TOPICS
+from ..sections import DEFAULT_TOPICS, Binding
 from .reader import Log
 
 COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
 IMAGE = "sensor_msgs/msg/Image"
 STRING = "std_msgs/msg/String"
 
-#: Message types each role accepts.
+_MULTIARRAYS = tuple(f"std_msgs/msg/{n}MultiArray" for n in ("UInt8", "Int8", "Byte", "Int16", "UInt16", "Int32",
+                                                             "UInt32", "Int64", "UInt64"))
+
+#: Message types each role accepts as a plain topic (the wheels, pressure and valves adapters
+#: of :data:`fieldeval.logs.bindings.DEFAULT_ADAPTERS`; a binding table reaches more).
 ROLE_TYPES: dict[str, tuple[str, ...]] = {
     "frames": (COMPRESSED_IMAGE, IMAGE),
     "camera_info": ("sensor_msgs/msg/CameraInfo",),
-    "wheels": ("sensor_msgs/msg/JointState",),
+    "wheels": ("sensor_msgs/msg/JointState", "nav_msgs/msg/Odometry", "geometry_msgs/msg/TwistStamped",
+               "sensor_msgs/msg/NavSatFix", "geometry_msgs/msg/PoseStamped"),
     "pressure": ("sensor_msgs/msg/FluidPressure",),
     "pump": ("std_msgs/msg/Float32", "std_msgs/msg/Float64"),
-    "valves": ("fieldeval_msgs/msg/ValveCommand",),
+    "valves": ("fieldeval_msgs/msg/ValveCommand", *_MULTIARRAYS,
+               *(f"std_msgs/msg/{n}" for n in ("UInt8", "UInt16", "UInt32", "UInt64", "Int32", "Int64"))),
     "gt_plants": (STRING,),
     "gt_boxes": (STRING,),
     "gt_pose": ("geometry_msgs/msg/PoseStamped",),
@@ -36,10 +43,16 @@ ROLE_TYPES: dict[str, tuple[str, ...]] = {
 }
 
 
-def _topic_of(topics: Mapping[str, str] | None, role: str) -> str:
+def _topic_of(topics: Mapping[str, Any] | None, role: str) -> str:
+    """The role's topic; of a binding table (``{"topic": ...}`` or ``{"topics": [...]}``) its first."""
     if role not in ROLE_TYPES:
         raise FieldevalError(f"unknown role {role!r}; roles: {', '.join(ROLE_TYPES)}")
-    return (topics or {}).get(role) or DEFAULT_TOPICS[role]
+    value = (topics or {}).get(role) or DEFAULT_TOPICS[role]
+    if isinstance(value, str):
+        return value
+    if isinstance(value, Binding):
+        return value.all_topics[0]
+    return value.get("topic") or list(value.get("topics") or [DEFAULT_TOPICS[role]])[0]
 
 
 def resolve_roles(log: Log, topics: Mapping[str, str] | None = None) -> dict[str, str | None]:
@@ -57,10 +70,17 @@ def role_problem(log: Log, topics: Mapping[str, str] | None, role: str) -> str |
         listing = ", ".join(f"{t} ({i.msgtype})" for t, i in known.items()) or "(none)"
         return (f"log {log.path} has no topic {topic!r} for role {role!r} "
                 f"(pipeline [topics].{role}); topics in the log: {listing}")
+    value = (topics or {}).get(role)
+    if value is not None and not isinstance(value, str):      # a binding table: checked as a whole
+        from .bindings import binding_problem
+
+        return binding_problem(log, value, role)
     msgtype = known[topic].msgtype
     if msgtype not in ROLE_TYPES[role]:
         return (f"log {log.path}: topic {topic!r} for role {role!r} (pipeline [topics].{role}) "
-                f"carries {msgtype}; role {role!r} reads {' or '.join(ROLE_TYPES[role])}")
+                f"carries {msgtype}; role {role!r} reads {' or '.join(ROLE_TYPES[role])}"
+                + ("; other types take a binding table with field and unit (docs/conventions.md)"
+                   if role in ("wheels", "pressure", "valves") else ""))
     return None
 
 

@@ -3,7 +3,7 @@
 Camera models: the inverse pinhole model of Nasir et al. 2023 (Eq 1-5; camera height h_c
 and tilt phi from the rig, intrinsics from CameraInfo), or Zhou's conveyor scale r_p
 (pixel per mm, a downward camera). The vehicle pose at each frame is the along-track
-distance from the wheel encoders (docs/conventions.md, odometry frame).
+distance of the read stage's travel table (docs/conventions.md, odometry frame).
 """
 
 from __future__ import annotations
@@ -17,13 +17,13 @@ from ..sections import Pipeline
 from .graph import Output, Record, Table, stage
 
 
-def odometry(wheels: pd.DataFrame, wheel_radius_m: float) -> pd.DataFrame:
-    """Along-track distance s (m) since the first wheel sample: mean wheel angle x radius."""
-    if len(wheels) < 2:
-        raise FieldevalError(f"the wheel encoder topic has {len(wheels)} message(s); at least 2 are needed "
-                             "to measure the distance travelled")
-    angle = wheels[["left_rad", "right_rad"]].to_numpy(float).mean(axis=1)
-    return pd.DataFrame({"t_ns": wheels["t_ns"].to_numpy("int64"), "s_m": (angle - angle[0]) * wheel_radius_m})
+def odometry(travel: pd.DataFrame) -> pd.DataFrame:
+    """The odometry frame ``t_ns, s_m``: the read stage's travel (along-track distance since
+    the first sample, from whatever the wheels role is bound to); at least two samples."""
+    if len(travel) < 2:
+        raise FieldevalError(f"the travel (wheels) topic has {len(travel)} usable message(s); at least 2 are "
+                             "needed to measure the distance travelled")
+    return pd.DataFrame({"t_ns": travel["t_ns"].to_numpy("int64"), "s_m": travel["s_m"].to_numpy(np.float64)})
 
 
 def distance_at(odo: pd.DataFrame, t_ns) -> np.ndarray:
@@ -145,13 +145,13 @@ OUTPUTS: dict[str, Output] = {
 }
 
 
-@stage(version=2, sections=("rig", "localize", "detect", "schedule"), outputs=OUTPUTS)
+@stage(version=3, sections=("rig", "localize", "detect", "schedule"), outputs=OUTPUTS)
 def localize(detect: dict, read: dict, cfg: Pipeline) -> dict:
     """Ground boxes of the detections in frames inside the encoder span (vehicle frame
     relative to the boom, and odometry frame ``s``), the odometry table ``s(t)``, the span
     in which the boom pose is known (``span``) and the camera's image size and ground view
     (``camera``)."""
-    odo = odometry(read["wheels"], cfg.rig.wheel_radius_m)
+    odo = odometry(read["travel"])
     K, width, height = camera_intrinsics(cfg, read.get("camera_info"))
     det = detect["detections"]
     ground = boxes_to_vehicle_frame(det, cfg, K)
