@@ -237,7 +237,7 @@ def _resolve_model(pipeline: Path, text: str, detect: dict) -> dict[str, str]:
 def _resolve_survey_file(pipeline: Path, text: str, key: str, name: str) -> dict[str, str]:
     """``[survey].plants`` / ``.stains`` as an absolute path plus its sha256 (``plants_sha256``),
     so the read stage's cache key changes with the file's content; a relative path is relative
-    to the pipeline file (``fieldeval run --survey-plants`` passes absolute ones)."""
+    to the pipeline file (``fieldeval run --truth`` passes absolute ones)."""
     from .io import file_sha256
 
     where = f"{pipeline}:{_line_of(text, ['survey', key]) or _line_of(text, ['survey']) or ''}".rstrip(":")

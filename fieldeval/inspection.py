@@ -243,7 +243,7 @@ def draft_pipeline_text(log_path: str | Path, like: str | Path, out: str | Path)
             placed = True
         elif name == "survey":
             chunk = ["# BASE's [survey] is of its own field run, left out: give this log's with",
-                     "# `fieldeval run --survey-plants FILE --survey-stains FILE` or a [survey] section here.", ""]
+                     "# `fieldeval run --truth plants.csv --truth stains.csv` or a [survey] section here.", ""]
         elif name == "pipeline":
             chunk = [re.sub(r"^(\s*name\s*=\s*).*$", lambda m: m.group(1) + toml_string(
                 f"{Path(log_name).stem} (draft like {base.info.name})"), ln) for ln in chunk]

@@ -39,3 +39,25 @@ def validate_metrics(obj: Any, source: str = "metrics.json") -> None:
     message = err.message if len(err.message) <= 200 else err.message[:197] + "..."
     more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
     raise FieldevalError(f"{source}: {err.json_path}: {message}{more}")
+
+
+def not_clean(metrics: dict) -> tuple[int, int, list[str]]:
+    """What ``data_quality`` says was left out of a run: (samples dropped by the signal
+    checks, frames skipped, one ``topic: n what (reason)`` entry per topic and reason).
+    Frames whose stamp was unusable are counted once, as skipped frames."""
+    dq = metrics.get("data_quality", {})
+    frames_topic = next((t for t, s in dq.get("topics", {}).items() if s.get("msgtype", "").endswith("Image")), None)
+    dropped, parts = 0, []
+    for topic, reasons in sorted(dq.get("signal_checks", {}).items()):
+        if topic == frames_topic:
+            continue
+        for reason, n in sorted(reasons.items()):
+            if n:
+                dropped += int(n)
+                parts.append(f"{topic}: {n} sample{'s' * (n != 1)} dropped ({reason})")
+    skipped = 0
+    for reason, n in sorted(dq.get("frames", {}).get("skipped", {}).items()):
+        if n:
+            skipped += int(n)
+            parts.append(f"{frames_topic or 'frames'}: {n} frame{'s' * (n != 1)} skipped ({reason})")
+    return dropped, skipped, parts

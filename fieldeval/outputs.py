@@ -4,7 +4,7 @@
 into a private staging folder next to OUT (same parent, so same filesystem), then swaps it
 with OUT. Everything of the earlier run that this run did not write is gone afterwards; the
 stage cache (``OUT/.fieldeval-cache``, or a ``--cache`` folder inside OUT) moves into the new
-folder. Names used in OUT's parent, all hidden: ``.OUT.fieldeval-lock`` (the lock file, kept),
+folder. Names used in OUT's parent, all hidden: ``.OUT.fieldeval-lock`` (the lock file, removed by its holder),
 ``.OUT.fieldeval-new-<pid>-<hex>`` (staging) and ``.OUT.fieldeval-old-<pid>-<hex>``.
 
 Concurrency: one run at a time writes OUT. The writer holds ``fcntl.flock`` on the lock file
@@ -140,16 +140,37 @@ def output_lock(out_dir: str | Path) -> Iterator[None]:
         return
     lock = _lock_path(out)
     lock.parent.mkdir(parents=True, exist_ok=True)
-    fd = os.open(lock, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o666)
+    fd = _open_locked(lock, out)
     try:
-        _acquire(fd, out)
         held.add(str(out))
         try:
             yield
         finally:
             held.discard(str(out))
     finally:
+        with contextlib.suppress(OSError):   # removed while held: a waiter on it re-opens (_open_locked)
+            os.unlink(lock)
         os.close(fd)  # releases the lock
+
+
+def _open_locked(lock: Path, out: Path) -> int:
+    """A descriptor holding ``flock`` on the file that is ``lock`` now: a holder removes the
+    file before it releases, so a lock won on a removed file is given up and taken again."""
+    while True:
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o666)
+        try:
+            _acquire(fd, out)
+            st = os.fstat(fd)
+            try:
+                now = os.stat(lock)
+            except FileNotFoundError:
+                now = None
+        except BaseException:
+            os.close(fd)
+            raise
+        if now is not None and (now.st_dev, now.st_ino) == (st.st_dev, st.st_ino):
+            return fd
+        os.close(fd)
 
 
 def _acquire(fd: int, out: Path) -> None:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import platform
 import sys
 import time
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import metadata as importlib_metadata
@@ -27,7 +28,7 @@ from .errors import FieldevalError
 from .io import file_sha256, to_jsonable, write_json, write_parquet
 from .logs.bindings import check_bindings
 from .logs.reader import open_log
-from .metrics import METRICS_SCHEMA_ID, validate_metrics
+from .metrics import METRICS_SCHEMA_ID, not_clean, validate_metrics
 from .outputs import output_cache_folder, replace_folder
 from .pipeline import run_stages
 from .resources import resolve_pipeline_path, shipped_pipeline
@@ -157,5 +158,14 @@ def run_log(log_path: str | Path, out_dir: str | Path, *, pipeline: str | None =
             write_parquet(staged / "tables" / f"{name}.parquet", table)
         write_json(staged / "manifest.json", manifest)
         write_json(staged / "metrics.json", metrics)
+    _warn_not_clean(log_path, out_dir, metrics)
     return RunOutcome(log_path, out_dir, pipe_path, cfg, metrics, manifest,
                       {name: out_dir / "tables" / f"{name}.parquet" for name in tables})
+
+
+def _warn_not_clean(log_path: Path, out_dir: Path, metrics: dict) -> None:
+    """One warning line when the signal checks dropped samples or frames were skipped."""
+    parts = not_clean(metrics)[2]
+    if parts:
+        warnings.warn(f"log {log_path}: {'; '.join(parts)}; counted in {out_dir / 'metrics.json'} data_quality "
+                      "(signal_checks, frames.skipped)", stacklevel=2)

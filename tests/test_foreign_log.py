@@ -75,8 +75,8 @@ def runs(tmp_path_factory):
              'field = "data", unit = "?" }')
     assert ready in text.splitlines()
     draft.write_text(text.replace(ready, ready[2:].replace('unit = "?"', 'unit = "bar"')))   # what the user does
-    fieldeval("run", str(f.path), "--pipeline", str(draft), "--survey-plants", str(f.plants_csv),
-              "--survey-stains", str(f.stains_csv), "--out", str(d / "foreign"), "-q")
+    fieldeval("run", str(f.path), "--pipeline", str(draft), "--truth", str(f.plants_csv),
+              "--truth", str(f.stains_csv), "--out", str(d / "foreign"), "-q")
     native = d / "native.toml"   # the native log as a field team has it: no per-frame boxes, no true pose
     native.write_text(ZHOU.read_text().replace('gt_boxes = "/ground_truth/boxes"', 'gt_boxes = "/not/recorded/boxes"')
                       .replace('gt_pose = "/ground_truth/boom_pose"', 'gt_pose = "/not/recorded/pose"'))

@@ -377,7 +377,7 @@ def test_sigkill_leaves_old_or_new_results_and_a_later_run_works(runs, tmp_path,
     m = run_log(E1, out).metrics
     assert results(out) == results(runs / "ref")
     assert leftovers(out.parent) == []
-    assert sorted(os.listdir(out.parent)) == [".out.fieldeval-lock", "out"]
+    assert sorted(os.listdir(out.parent)) == ["out"]   # no lock file outlives the run
     if point != "cache_save":   # the cache came through every kill (moved back where needed)
         assert all(m["performance"]["stages_from_cache"].values()), m["performance"]["stages_from_cache"]
     assert all(run_log(E1, out).metrics["performance"]["stages_from_cache"].values())

@@ -1,5 +1,5 @@
 """Ground truth from a field survey (issue 20): CSV / JSON files of surveyed plants and measured
-stains, the ``[survey]`` pipeline section and ``fieldeval run --survey-plants/--survey-stains``."""
+stains, the ``[survey]`` pipeline section and ``fieldeval run --truth FILE``."""
 
 from __future__ import annotations
 
@@ -170,7 +170,7 @@ def test_run_with_the_survey_as_csv_equals_the_run_with_truth_in_the_log(tmp_pat
     assert native.returncode == 0, native.stderr
     rel = [str(p.relative_to(tmp_path)) for p in (f.plants_csv, f.stains_csv)]  # relative to the current folder
     proc = fieldeval("run", str(E1), "--pipeline", str(toml), "--out", str(tmp_path / "surveyed"), "-q",
-                     "--survey-plants", rel[0], "--survey-stains", rel[1], cwd=tmp_path)
+                     "--truth", rel[1], "--truth", rel[0], cwd=tmp_path)   # kinds from the headers
     assert proc.returncode == 0, proc.stderr
     warned = [ln for ln in proc.stderr.splitlines() if "warning" in ln]
     assert len(warned) == 2 and all(re.search(r"the survey file .* is used; the log's ground truth on /ground_truth/", w)
@@ -198,24 +198,29 @@ def test_run_with_the_survey_as_csv_equals_the_run_with_truth_in_the_log(tmp_pat
     lines = f.plants_csv.read_text().splitlines()
     f.plants_csv.write_text("\n".join(lines[:-1]) + "\n")
     again = fieldeval("run", str(E1), "--pipeline", str(toml), "--out", str(tmp_path / "surveyed"), "-q",
-                      "--survey-plants", rel[0], "--survey-stains", rel[1], cwd=tmp_path)
+                      "--truth", rel[1], "--truth", rel[0], cwd=tmp_path)   # kinds from the headers
     assert again.returncode == 0, again.stderr
     manifest2 = json.loads((tmp_path / "surveyed" / "manifest.json").read_text())
     assert manifest2["stage_keys"]["read"] != manifest["stage_keys"]["read"]
     assert _metrics(tmp_path / "surveyed")["coverage"]["n_targets"] == a["coverage"]["n_targets"] - 1
 
 
-def test_run_survey_flags_refuse_bad_input_in_one_line(tmp_path):
-    proc = fieldeval("run", str(E1), "--out", str(tmp_path / "o"), "--survey-plants", str(tmp_path / "none.csv"))
+def test_run_truth_refuses_bad_input_in_one_line(tmp_path):
+    proc = fieldeval("run", str(E1), "--out", str(tmp_path / "o"), "--truth", str(tmp_path / "none.csv"))
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
-    assert re.search(r"error: --survey-plants file .*none\.csv: no such file", proc.stderr), proc.stderr
+    assert re.search(r"error: --truth file .*none\.csv: no such file", proc.stderr), proc.stderr
+    odd = write(tmp_path / "odd.csv", "id,x,y\n1,2,3\n")
+    proc = fieldeval("run", str(E1), "--out", str(tmp_path / "o"), "--truth", str(odd))
+    assert proc.returncode == 2 and re.search(r"odd\.csv: header 'id,x,y' is neither a plants survey", proc.stderr)
     bad = write(tmp_path / "bad.csv", "nozzle,y_start_m,y_end_m\n9,0,1\n")
-    proc = fieldeval("run", str(E1), "--out", str(tmp_path / "o"), "--survey-stains", str(bad), "-q")
+    proc = fieldeval("run", str(E1), "--out", str(tmp_path / "o"), "--truth", str(bad), "--truth", str(bad))
+    assert proc.returncode == 2 and "are both stains surveys" in proc.stderr
+    proc = fieldeval("run", str(E1), "--out", str(tmp_path / "o"), "--truth", str(bad), "-q")
     errors = [ln for ln in proc.stderr.splitlines() if "error:" in ln]
     assert proc.returncode == 2 and len(errors) == 1, proc.stderr
     assert re.search(r"survey stains file .*bad\.csv:2: column nozzle: 9 is not a nozzle", errors[0])
-    proc = fieldeval("run", str(E1), str(E1.with_name("zhou2021_E2.mcap")), "--out", str(tmp_path / "o"), "--survey-stains", str(bad))
-    assert proc.returncode == 2 and "--survey-stains takes one log" in proc.stderr
+    proc = fieldeval("run", str(E1), str(E1.with_name("zhou2021_E2.mcap")), "--out", str(tmp_path / "o"), "--truth", str(bad))
+    assert proc.returncode == 2 and "--truth takes one log" in proc.stderr
 
 
 def test_spreadsheet_exports_read_the_same(tmp_path):

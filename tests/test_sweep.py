@@ -109,3 +109,10 @@ def test_bad_set_is_one_line(tmp_path, capsys, setting, message):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0], err
     assert not (out / "points").exists()
+
+
+def test_no_lock_file_outlives_the_sweep(sweep):
+    out, _ = sweep
+    left = sorted(str(p.relative_to(out)) for p in out.rglob(".*.fieldeval-lock"))
+    left += [p.name for p in out.parent.glob(".*.fieldeval-lock")]
+    assert left == []

@@ -64,17 +64,24 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def _survey_overrides(args: argparse.Namespace, logs: list[Path]) -> dict[str, str]:
-    """``--survey-plants`` / ``--survey-stains`` as pipeline overrides ``survey.plants`` /
-    ``survey.stains`` (absolute paths: a relative one is relative to the current folder here,
-    not to the pipeline file), recorded like ``--set``. A survey is of one field run: one log."""
+    """``--truth FILE`` (repeated) as pipeline overrides ``survey.plants`` / ``survey.stains``,
+    each file's kind read from its header (absolute paths: a relative one is relative to the
+    current folder here, not to the pipeline file), recorded like ``--set``. A survey is of one
+    field run: one log."""
     from ..inputs import require_regular_file
+    from ..logs.survey import survey_kind
 
-    given = {key: value for key, value in (("plants", args.survey_plants), ("stains", args.survey_stains)) if value}
-    if given and (len(logs) != 1 or args.scheduler):
-        raise FieldevalError(f"--survey-{next(iter(given))} takes one log (a survey is of one field run); got "
-                             f"{len(logs)} logs" + (" and --scheduler" if args.scheduler else ""))
-    return {f"survey.{key}": str(require_regular_file(value, f"--survey-{key} file").resolve())
-            for key, value in given.items()}
+    if args.truth and (len(logs) != 1 or args.scheduler):
+        raise FieldevalError(f"--truth takes one log (a survey is of one field run); got {len(logs)} logs"
+                             + (" and --scheduler" if args.scheduler else ""))
+    given: dict[str, str] = {}
+    for name in args.truth or ():
+        path = require_regular_file(name, "--truth file").resolve()
+        kind = survey_kind(path)
+        if kind in given:
+            raise FieldevalError(f"--truth: {given[kind]} and {path} are both {kind} surveys; give one of each kind")
+        given[kind] = str(path)
+    return {f"survey.{kind}": path for kind, path in given.items()}
 
 
 def _check_pipeline_arg(pipeline: str | None) -> None:
@@ -89,7 +96,9 @@ def _check_pipeline_arg(pipeline: str | None) -> None:
 
 
 def summary_line(name: str, m: dict) -> str:
-    """One line per log: the headline numbers."""
+    """One line per log: the headline numbers, and what data_quality says was left out."""
+    from ..metrics import not_clean
+
     parts = [name]
     dev = m.get("spray_deviation", {})
     if "pooled_mm" in dev:
@@ -97,16 +106,21 @@ def summary_line(name: str, m: dict) -> str:
         parts.append(f"d_u/d_l n={p['n']} AE={_f(p['AE'])} mm RMSE={_f(p['RMSE'])} mm")
     cs = m.get("correct_spray", {})
     if "rate" in cs:
-        parts.append(f"correct spray {cs['n_correct']}/{cs['n_targets']} = {_f(100 * cs['rate'])} %")
+        parts.append(f"correct spray {cs['n_correct']}/{cs['n_targets']} = {_f(None if cs['rate'] is None else 100 * cs['rate'])} %")
     ch = m.get("chemical", {})
     if "saving" in ch:
-        parts.append(f"saving {_f(100 * ch['saving'])} %")
+        parts.append(f"saving {_f(None if ch['saving'] is None else 100 * ch['saving'])} %")
     det = m.get("detection", {})
     if "f1" in det:
         parts.append(f"detection F1 {_f(det['f1'], 3)}")
     perf = m.get("performance", {})
     if perf.get("frames_per_s"):
         parts.append(f"{perf['frames_per_s']:.0f} frames/s")
+    dropped, skipped, _ = not_clean(m)
+    if dropped or skipped:
+        left_out = [f"{n} {what}{'s' * (n != 1)} {how}" for n, what, how in
+                    ((dropped, "sample", "dropped"), (skipped, "frame", "skipped")) if n]
+        parts.append(f"not clean: {', '.join(left_out)} (data_quality)")
     return " | ".join(parts)
 
 
@@ -141,8 +155,8 @@ def add_subcommands(sub) -> None:
                               "  fieldeval run sample_logs/*.mcap --out out -j 2\n"
                               "  fieldeval run my_bag/ --pipeline pipelines/zhou2021.toml --out out/my_bag\n"
                               "  fieldeval run cut.mcap --salvage --out out/cut\n"
-                              "  fieldeval run my_bag/ --pipeline draft.toml --survey-plants plants.csv "
-                              "--survey-stains stains.csv --out out/my_bag")
+                              "  fieldeval run my_bag/ --pipeline draft.toml --truth plants.csv "
+                              "--truth stains.csv --out out/my_bag")
     p.add_argument("logs", nargs="+", metavar="LOG", help="MCAP file, ROS 2 bag folder or ROS 1 .bag file")
     p.add_argument("--pipeline", help="pipeline file (default: the one the log names in its metadata)")
     p.add_argument("--out", default="out", help="output folder (default: %(default)s)")
@@ -163,12 +177,12 @@ def add_subcommands(sub) -> None:
                    help="evaluate a damaged MCAP log anyway: only the chunks that pass their checks are "
                         "read, and metrics.json records what was lost (without it a damaged log stops "
                         "with one line saying what is lost and what survives, exit status 2)")
-    p.add_argument("--survey-plants", metavar="FILE",
-                   help="ground truth from a field survey: the surveyed plants, CSV plant_id,x_min_m,x_max_m,y_min_m,"
-                        "y_max_m[,row] in the field frame (or a ground-truth JSON file); sets [survey].plants for "
-                        "this run (one log; it wins over ground truth in the log; docs/conventions.md)")
-    p.add_argument("--survey-stains", metavar="FILE",
-                   help="the measured stains, CSV nozzle,y_start_m,y_end_m (or JSON); sets [survey].stains")
+    p.add_argument("--truth", metavar="FILE", action="append",
+                   help="ground truth from a field survey, in the field frame (repeat for each file; the kind is "
+                        "read from the header): surveyed plants, CSV plant_id,x_min_m,x_max_m,y_min_m,y_max_m[,row], "
+                        "or measured stains, CSV nozzle,y_start_m,y_end_m, or a ground-truth JSON file; sets "
+                        "[survey].plants / .stains for this run (one log; it wins over ground truth in the log; "
+                        "docs/own-logs.md)")
     p.add_argument("-q", "--quiet", action="store_true", help="no per-stage progress")
     p.set_defaults(func=cmd_run)
 

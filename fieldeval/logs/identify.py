@@ -253,7 +253,7 @@ def _ground_truth(v: _Log, base: Pipeline) -> list[RoleDraft]:
         out["gt_pose"] = RoleDraft("gt_pose", pose, "BASE's true boom pose topic, a PoseStamped")
     for role, what in (("gt_plants", "plants"), ("gt_stains", "stains")):
         out.setdefault(role, RoleDraft(role, None, f"no ground-truth {what} in the log: give the survey "
-                                       f"(fieldeval run --survey-{what} FILE, or [survey].{what})"))
+                                       f"(fieldeval run --truth FILE, or [survey].{what})"))
     return list(out.values())
 
 

@@ -37,6 +37,28 @@ ORDERED = {"gt_plants": (("x_min_m", "x_max_m"), ("y_min_m", "y_max_m")), "gt_st
 JSON_SUFFIXES = (".json", ".jsonl")
 
 
+def survey_kind(path: str | Path) -> str:
+    """``"plants"`` or ``"stains"``: what a survey file holds, from its header (CSV: a
+    ``plant_id`` or a ``nozzle`` column) or its objects' ``schema`` (JSON); FieldevalError
+    naming the file otherwise."""
+    p = Path(path)
+    if p.suffix.lower() in JSON_SUFFIXES:
+        role, _ = read_gt_sidecar(p)
+        if role not in CSV_COLUMNS:
+            raise FieldevalError(f"survey file {p}: holds {role.removeprefix('gt_')} ground truth; a survey gives "
+                                 "plants or stains")
+        return role.removeprefix("gt_")
+    text = read_input_text(p, "survey file", encoding="utf-8-sig")
+    first = next((ln for ln in text.splitlines() if ln.strip()), "")
+    header = {c.strip() for c in next(csv.reader([first]), [])}
+    kinds = [role.removeprefix("gt_") for role, (_, required, _, _) in CSV_COLUMNS.items() if required[0] in header]
+    if len(kinds) != 1:
+        raise FieldevalError(f"survey file {p}: header {first.strip()[:120]!r} is neither a plants survey "
+                             f"({','.join(CSV_COLUMNS['gt_plants'][1])}[,row]) nor a stains survey "
+                             f"({','.join(CSV_COLUMNS['gt_stains'][1])})")
+    return kinds[0]
+
+
 def nearest_nozzle(x_m: np.ndarray, nozzle_x_m: Sequence[float]) -> np.ndarray:
     """Index of the nozzle nearest to each lateral position (docs/conventions.md: a plant's row)."""
     nz = np.asarray(nozzle_x_m, float)

@@ -147,7 +147,8 @@ class FrameDetector:
             return (*head, 0, 0, "undecodable"), none, None
         h, w = img.shape[:2]
         full = np.column_stack([boxes[:, :4] * reduction - 0.5, boxes[:, 4]])
-        return (*head, w * reduction, h * reduction, "ok"), full, img
+        width, height = size or (w * reduction, h * reduction)   # the full-size header, not the reduced decode
+        return (*head, width, height, "ok"), full, img
 
     def watched(self, frame) -> tuple[FrameRow, np.ndarray, bool | None]:
         """``(row, boxes, green)``: :meth:`__call__` with, for a sim-only CNN, ExG's verdict on
@@ -161,7 +162,7 @@ class FrameDetector:
         return row, boxes, has_vegetation(img)
 
 
-@stage(version=3, sections=("topics", "rig", "localize", "detect"), outputs=OUTPUTS)
+@stage(version=4, sections=("topics", "rig", "localize", "detect"), outputs=OUTPUTS)
 def detect(read, log, cfg: Pipeline) -> dict:
     """Detect plants in every frame. Outputs ``frames`` (one row per frame with its status:
     ``ok``, ``undecodable`` or ``oversized``, see :data:`FRAME_STATUSES`) and ``detections``
@@ -195,4 +196,21 @@ def detect(read, log, cfg: Pipeline) -> dict:
     detections = pd.DataFrame(det_rows, columns=["frame_index", "stamp_ns", "x_min_px", "y_min_px",
                                                  "x_max_px", "y_max_px", "score"])
     detections = detections.astype({"frame_index": "int64", "stamp_ns": "int64"})
+    if cfg.rig.camera_matrix is None:
+        check_frame_size(log, cfg.topics.camera_info, topic, _camera_info(read), frames_df)
     return {"frames": frames_df, "detections": detections}
+
+
+def check_frame_size(log, info_topic: str, topic: str, camera_info: dict | None, frames: pd.DataFrame) -> None:
+    """The camera's frames (the size most decoded frames have, from their full-size headers)
+    must be the size the CameraInfo intrinsics are for; else FieldevalError naming both."""
+    ok = frames[frames["status"] == "ok"]
+    if not camera_info or ok.empty:
+        return
+    sizes = ok.groupby(["width_px", "height_px"]).size()
+    (w, h), n = sizes.idxmax(), int(sizes.max())
+    if (w, h) != (camera_info["width"], camera_info["height"]):
+        raise FieldevalError(f"log {log.path}: topic {info_topic}: CameraInfo is for {camera_info['width']}x"
+                             f"{camera_info['height']} px but the frames on {topic} are {w}x{h} px ({n} of {len(ok)} "
+                             "decoded frames); the intrinsics must be for the frames' size: fix the CameraInfo, or set "
+                             "[rig].camera_matrix and [rig].image_size_px in the pipeline")
