@@ -20,10 +20,11 @@ demo: setup
 	$(BIN)/fieldeval run sample_logs/*.mcap --out out --quiet
 	$(BIN)/fieldeval tables --runs out --out out/reports --quiet
 
-# The suite, then the checks against committed files once more as another CPU would compute
-# them (check-portable).
+# The suite on two worker processes (pytest-xdist; a test file stays on one worker, so its
+# module fixtures are made once), then the checks against committed files once more as
+# another CPU would compute them (check-portable).
 test:
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile
 	$(MAKE) --no-print-directory check-portable
 
 # What compares results with committed files (reports/, sample_logs/), run as on an older CPU:

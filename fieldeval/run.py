@@ -25,8 +25,10 @@ import pandas as pd
 from . import __version__
 from .config import load_pipeline
 from .errors import FieldevalError
+from .evaluation.survey_offset import disagreement
 from .io import file_sha256, to_jsonable, write_json, write_parquet
 from .logs.bindings import check_bindings
+from .logs.detections import detections_topic
 from .logs.reader import open_log
 from .metrics import METRICS_SCHEMA_ID, not_clean, validate_metrics
 from .outputs import output_cache_folder, replace_folder
@@ -115,6 +117,8 @@ def run_log(log_path: str | Path, out_dir: str | Path, *, pipeline: str | None =
         pipe_path = pipeline_for_log(log, pipeline)
         cfg = load_pipeline(pipe_path, overrides)
         check_bindings(log, cfg.topics.to_dict(), cfg.rig.n_nozzles)   # before any stage, cached or not
+        if cfg.detect.detector == "recorded":                          # the robot's own boxes: topic, type, layout
+            detections_topic(log, cfg.topics.to_dict())
         log_sha = file_sha256(log_path)
         with detect_workers.frame_workers(frame_workers):
             result = run_stages(STAGES, log=log, log_key=log_sha, cfg=cfg, cache_dir=cache, progress=progress)
@@ -158,14 +162,18 @@ def run_log(log_path: str | Path, out_dir: str | Path, *, pipeline: str | None =
             write_parquet(staged / "tables" / f"{name}.parquet", table)
         write_json(staged / "manifest.json", manifest)
         write_json(staged / "metrics.json", metrics)
-    _warn_not_clean(log_path, out_dir, metrics)
+    _warn_what_the_metrics_say(log_path, out_dir, metrics)
     return RunOutcome(log_path, out_dir, pipe_path, cfg, metrics, manifest,
                       {name: out_dir / "tables" / f"{name}.parquet" for name in tables})
 
 
-def _warn_not_clean(log_path: Path, out_dir: Path, metrics: dict) -> None:
-    """One warning line when the signal checks dropped samples or frames were skipped."""
+def _warn_what_the_metrics_say(log_path: Path, out_dir: Path, metrics: dict) -> None:
+    """One warning line each, cached run or not: samples dropped or frames skipped
+    (``data_quality``), a survey origin the registered plants disagree with (``survey_offset``)."""
     parts = not_clean(metrics)[2]
     if parts:
         warnings.warn(f"log {log_path}: {'; '.join(parts)}; counted in {out_dir / 'metrics.json'} data_quality "
                       "(signal_checks, frames.skipped)", stacklevel=2)
+    line = disagreement(metrics.get("survey_offset", {"available": False}))
+    if line:
+        warnings.warn(f"log {log_path}: {line}", stacklevel=2)

@@ -33,6 +33,11 @@ DEFAULT_TOPICS: dict[str, str] = {
     "gt_stains": "/ground_truth/stains",
 }
 
+#: Default topics of the roles read only when a pipeline asks for them, not looked for by
+#: every run (so they are not in DEFAULT_TOPICS): ``detections``, the robot's own
+#: ``vision_msgs/msg/Detection2DArray`` boxes, replayed by ``[detect].detector = "recorded"``.
+OPTIONAL_TOPICS: dict[str, str] = {"detections": "/camera/detections"}
+
 
 class Section:
     """Common behaviour of the section dataclasses."""
@@ -110,6 +115,7 @@ class Topics(Section):
     gt_boxes: str = DEFAULT_TOPICS["gt_boxes"]
     gt_pose: str = DEFAULT_TOPICS["gt_pose"]
     gt_stains: str = DEFAULT_TOPICS["gt_stains"]
+    detections: str | None = None          # unset: OPTIONAL_TOPICS["detections"], read by detector = "recorded"
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> Topics:
@@ -119,6 +125,8 @@ class Topics(Section):
     def topic(self, role: str) -> str:
         """The topic of ``role`` (of a per-topic valve binding: its first topic)."""
         value = getattr(self, role)
+        if value is None:
+            return OPTIONAL_TOPICS[role]
         return value.all_topics[0] if isinstance(value, Binding) else value
 
 

@@ -140,7 +140,7 @@ def test_cli_text_json_and_errors(gap_log, tmp_path, monkeypatch, capsys):
     assert err == f"fieldeval inspect: error: log {tmp_path / 'missing.mcap'}: no such file or folder\n"
     (tmp_path / "bad.toml").write_text("[topics]\nfrmes = '/x'\n")
     assert _main(monkeypatch, ["inspect", str(gap_log.path), "--pipeline", str(tmp_path / "bad.toml")]) == 2
-    assert "bad.toml:2: [topics].frmes: unknown key (allowed here: camera_info, frames," in capsys.readouterr().err
+    assert "bad.toml:2: [topics].frmes: unknown key (allowed here: camera_info, detections, frames," in capsys.readouterr().err
 
 
 def test_pipeline_topics_reads_the_shipped_pipelines():

@@ -4,6 +4,7 @@
 - :mod:`.stats`: Table 1 statistics, correct-spray rate, chemical saving (Zhou 2021)
 - :mod:`.detection`: precision / recall / F1 at an IoU threshold (Nasir 2023 Eq 12-14)
 - :mod:`.agreement`: replayed versus recorded valve commands
+- :mod:`.survey_offset`: the survey's along-track origin from the registered plants (issue 20)
 """
 
 from .agreement import command_agreement, match_intervals
@@ -18,6 +19,7 @@ from .stats import (
     spray_deviation_metrics,
     wilson_interval,
 )
+from .survey_offset import estimate_offset
 
 __all__ = [
     "bootstrap_mean_ci",
@@ -27,6 +29,7 @@ __all__ = [
     "correct_spray",
     "cumulative_volume_l",
     "detection_prf",
+    "estimate_offset",
     "deviation_summary",
     "match_detections",
     "match_intervals",

@@ -15,7 +15,7 @@ import numpy as np
 import pandas as pd
 
 from ..errors import FieldevalError
-from ..sections import DEFAULT_TOPICS, Binding
+from ..sections import DEFAULT_TOPICS, OPTIONAL_TOPICS, Binding
 from .reader import Log
 
 COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
@@ -42,12 +42,18 @@ ROLE_TYPES: dict[str, tuple[str, ...]] = {
     "gt_stains": (STRING,),
 }
 
+#: Roles read only when the pipeline asks for them (default topics:
+#: :data:`fieldeval.sections.OPTIONAL_TOPICS`); :func:`resolve_roles` and the read stage's
+#: ``roles_found`` leave them out. ``detections``: the robot's own boxes, read by
+#: ``[detect].detector = "recorded"`` (:mod:`.detections`).
+OPTIONAL_ROLE_TYPES: dict[str, tuple[str, ...]] = {"detections": ("vision_msgs/msg/Detection2DArray",)}
+
 
 def _topic_of(topics: Mapping[str, Any] | None, role: str) -> str:
     """The role's topic; of a binding table (``{"topic": ...}`` or ``{"topics": [...]}``) its first."""
-    if role not in ROLE_TYPES:
-        raise FieldevalError(f"unknown role {role!r}; roles: {', '.join(ROLE_TYPES)}")
-    value = (topics or {}).get(role) or DEFAULT_TOPICS[role]
+    if role not in ROLE_TYPES and role not in OPTIONAL_ROLE_TYPES:
+        raise FieldevalError(f"unknown role {role!r}; roles: {', '.join([*ROLE_TYPES, *OPTIONAL_ROLE_TYPES])}")
+    value = (topics or {}).get(role) or DEFAULT_TOPICS.get(role) or OPTIONAL_TOPICS[role]
     if isinstance(value, str):
         return value
     if isinstance(value, Binding):
@@ -76,9 +82,10 @@ def role_problem(log: Log, topics: Mapping[str, str] | None, role: str) -> str |
 
         return binding_problem(log, value, role)
     msgtype = known[topic].msgtype
-    if msgtype not in ROLE_TYPES[role]:
+    types = ROLE_TYPES.get(role) or OPTIONAL_ROLE_TYPES[role]
+    if msgtype not in types:
         return (f"log {log.path}: topic {topic!r} for role {role!r} (pipeline [topics].{role}) "
-                f"carries {msgtype}; role {role!r} reads {' or '.join(ROLE_TYPES[role])}"
+                f"carries {msgtype}; role {role!r} reads {' or '.join(types)}"
                 + ("; other types take a binding table with field and unit (docs/conventions.md)"
                    if role in ("wheels", "pressure", "valves") else ""))
     return None

@@ -27,9 +27,9 @@ from ..errors import FieldevalError
 from ..logs import images, roles, signals
 from ..logs.decode import decode_frame, frame_size, is_oversized, reduction_for_width
 from ..sections import Detect, Pipeline
-from .graph import Output, Table, stage
+from .graph import Output, Record, Table, stage
 
-FRAME_STATUSES = ("ok", "undecodable", "oversized") + tuple(signals.REASONS[1:])   # + unusable stamps
+FRAME_STATUSES = ("ok", "undecodable", "oversized", "no_detections") + tuple(signals.REASONS[1:])   # + unusable stamps
 
 
 def ground_model(cfg: Pipeline, camera_info: dict | None, reduction: int) -> ToGround:
@@ -93,8 +93,11 @@ def make_detector(params: Detect, scale: float = 1.0, to_ground: ToGround | None
         from ..detection.detectors import pipeline_cnn
 
         return pipeline_cnn(params.to_dict())
+    if params.detector == "recorded":
+        raise FieldevalError("[detect].detector = 'recorded' replays a log's own boxes (role detections) in "
+                             "fieldeval run; it is not a detector of images (use 'exg-otsu', 'exg-improved' or 'cnn')")
     raise FieldevalError(f"[detect].detector = {params.detector!r} is not built in this version "
-                         "(available: 'exg-otsu', 'exg-improved', 'cnn')")
+                         "(available: 'exg-otsu', 'exg-improved', 'cnn', and 'recorded' in fieldeval run)")
 
 
 def _camera_info(read: dict | None) -> dict | None:
@@ -108,6 +111,7 @@ OUTPUTS: dict[str, Output] = {
                          "score": "float64"}),
     "frames": Table({"frame_index": "int64", "stamp_ns": "int64", "log_time_ns": "int64", "width_px": "int64",
                      "height_px": "int64", "status": "str", "n_detections": "int64"}),
+    "recorded": Record(optional=True),   # detector = "recorded": topic, layout, match counts (detection.recorded)
 }
 
 
@@ -162,17 +166,26 @@ class FrameDetector:
         return row, boxes, has_vegetation(img)
 
 
-@stage(version=4, sections=("topics", "rig", "localize", "detect"), outputs=OUTPUTS)
+@stage(version=5, sections=("topics", "rig", "localize", "detect"), outputs=OUTPUTS)
 def detect(read, log, cfg: Pipeline) -> dict:
     """Detect plants in every frame. Outputs ``frames`` (one row per frame with its status:
     ``ok``, ``undecodable`` or ``oversized``, see :data:`FRAME_STATUSES`) and ``detections``
     (boxes in full-resolution pixels). Each frame is decoded at the reduction its own header
     size calls for. With frame workers (:func:`.detect_workers.frame_workers`) frames are
-    decoded and detected in worker processes, with the same result."""
+    decoded and detected in worker processes, with the same result. ``detector = "recorded"``
+    decodes and detects nothing: the log's own boxes (:mod:`fieldeval.detection.recorded`;
+    frames without a detections message: status ``no_detections``), plus ``recorded``."""
     from .detect_workers import detect_frames
 
     topic = cfg.topics.frames
     roles.require(log, cfg.topics.to_dict(), "frames")
+    if cfg.detect.detector == "recorded":
+        from ..detection.recorded import recorded_detect
+
+        out = recorded_detect(log, cfg.topics.to_dict(), images.iter_frames(log, topic, check_stamps=True))
+        if cfg.rig.camera_matrix is None:
+            check_frame_size(log, cfg.topics.camera_info, topic, _camera_info(read), out["frames"])
+        return out
     frame_rows, det_rows = [], []
     total = log.topics()[topic].message_count
     frames = images.iter_frames(log, topic, check_stamps=True)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from ..evaluation import agreement, coverage, detection, deviation, stats
+from ..evaluation import agreement, coverage, detection, deviation, stats, survey_offset
 from ..sections import Actuate, Pipeline
 from ..units import NS
 from .actuate import event_volume_l
@@ -171,6 +171,22 @@ def plant_coverage(read: dict, detect: dict, localize: dict, cfg: Pipeline) -> p
                                    localize["camera"], cfg.schedule.margin_m, lost)
 
 
+def survey_offset_check(read: dict, localize: dict, register: dict, cfg: Pipeline) -> dict:
+    """metrics.json ``survey_offset`` (:mod:`fieldeval.evaluation.survey_offset`): the survey
+    origin the registered plants imply, on the boom track the bands use, against the declared
+    one (``[survey].boom_start_y_m``; 0 for truth from the log). Reported, never applied; one
+    warning line when they disagree by more than the spray margin (fieldeval.run, on cached runs too)."""
+    plants = register["plants"]
+    source = "survey" if cfg.survey.plants else "log"
+    if len(plants) == 0:
+        return _unavailable("the replay registered no plants")
+    _, t, y, _ = boom_track(read, localize, cfg.rig.nozzle_height_m)
+    odo = localize["odometry"]
+    centre = survey_offset.registered_centres_m(plants, odo["t_ns"].to_numpy(), odo["s_m"].to_numpy(float), t, y)
+    declared = cfg.survey.boom_start_y_m if source == "survey" else 0.0
+    return survey_offset.survey_offset(plants, centre, read["gt_plants"], declared, cfg.schedule.margin_m, source)
+
+
 def data_quality(read: dict, detect: dict, localize: dict, register: dict, schedule: dict, actuate: dict) -> dict:
     frames = detect["frames"]
     skipped = frames[frames["status"] != "ok"]
@@ -188,6 +204,7 @@ def data_quality(read: dict, detect: dict, localize: dict, register: dict, sched
         "commands": {**schedule["summary"], **actuate["summary"]},
         "damage": read.get("damage", {"damaged": False}),
         "signal_checks": read.get("signal_checks", {}),
+        **({"recorded_detections": detect["recorded"]} if "recorded" in detect else {}),   # detector = "recorded"
     }
 
 
@@ -202,7 +219,7 @@ OUTPUTS: dict[str, Output] = {
 }
 
 
-@stage(version=2, sections=("pipeline", "rig", "schedule", "actuate", "evaluate"), outputs=OUTPUTS)
+@stage(version=3, sections=("pipeline", "rig", "schedule", "actuate", "evaluate", "survey"), outputs=OUTPUTS)
 def evaluate(read: dict, detect: dict, localize: dict, register: dict, schedule: dict, actuate: dict,
              footprint: dict, control: dict, deposition: dict, cfg: Pipeline) -> dict:
     """``metrics`` (the deterministic part of metrics.json) and ``plant_deviations``."""
@@ -250,6 +267,8 @@ def evaluate(read: dict, detect: dict, localize: dict, register: dict, schedule:
     else:
         metrics["registration"] = {"n_plants": int(len(register["plants"]))}
     metrics["registration"]["n_late_commands"] = int(schedule["commands"]["late"].sum())
+    metrics["survey_offset"] = (survey_offset_check(read, localize, register, cfg) if "gt_plants" in read
+                                else _unavailable("the log has no ground-truth plant extents (role gt_plants)"))
     metrics["data_quality"] = data_quality(read, detect, localize, register, schedule, actuate)
     out["metrics"] = metrics
     return out

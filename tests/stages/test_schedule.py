@@ -66,7 +66,7 @@ def test_delay_action_spray_lands_on_the_margined_box(v, ahead, length, t_c):
     """Physics (module doc): the spray of the open command lands when the nozzle is ``margin``
     before the near edge, that of the close command ``margin`` after the far edge."""
     p = zhou_schedule()
-    odo = constant_speed_odometry(v, 20.0, 0.01)
+    odo = constant_speed_odometry(v, t_c + (ahead + length + 0.1) / v + 1.0, 0.01)   # long enough to land the close
     s_boom = v * t_c
     plants = plants_table([t_c], [s_boom + ahead], [s_boom + ahead + length], speed_m_s=v)
     t_open, t_close, _ = delay_action_times(plants, odo, p, H)
