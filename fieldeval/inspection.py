@@ -20,9 +20,9 @@ from .errors import FieldevalError
 from .logs.bindings import resolve
 from .logs.identify import RoleDraft, identify_roles, toml_string, toml_value
 from .logs.reader import LogDamageWarning, iso_ns, open_log
-from .logs.roles import DEFAULT_TOPICS, ROLE_TYPES, role_problem, topic_stats
+from .logs.roles import DEFAULT_TOPICS, OPTIONAL_ROLE_TYPES, ROLE_TYPES, role_problem, topic_stats
 from .resources import shipped_pipeline
-from .sections import BINDABLE_ROLES
+from .sections import BINDABLE_ROLES, OPTIONAL_TOPICS
 
 
 def pipeline_topics(path: str | Path) -> dict[str, Any]:
@@ -85,6 +85,11 @@ def inspect_log(path: str | Path, topics: Mapping[str, str] | None = None,
                         roles[role].update(status=status)
                 if status == "does not fit":
                     roles[role]["problem"] = problem
+            for role in OPTIONAL_ROLE_TYPES:              # listed only where the log has the topic
+                topic = bound.get(role) or OPTIONAL_TOPICS[role]
+                if topic in known:
+                    ok = role_problem(log, bound, role) is None
+                    roles[role] = {"topic": topic, "status": "found" if ok else "wrong type", "type": known[topic].msgtype}
             start, end = log.start_ns, log.end_ns
             out = {
                 "file": str(log.path), "format": log.format, "size_bytes": log.size_bytes,

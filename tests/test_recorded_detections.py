@@ -339,3 +339,18 @@ def test_stamp_matching_edges():
     assert match_to_frames(frames, msgs).tolist() == [0, -1, 3, -1, 2, -1, 1]
     assert match_to_frames(np.array([0, 2 * TOL], np.int64), np.array([TOL], np.int64)).tolist() == [0]   # a tie
     assert match_to_frames(np.zeros(0, np.int64), msgs[:2]).tolist() == [-1, -1]
+
+
+def test_inspect_lists_and_the_draft_binds_the_detections(written, tmp_path):
+    """The only Detection2DArray topic: listed by inspect, bound by --draft-pipeline with its comment."""
+    from fieldeval.cli import main
+    from fieldeval.config import load_pipeline
+    from fieldeval.inspection import inspect_log
+
+    assert inspect_log(written["log"])["roles"]["detections"] == {
+        "topic": "/camera/detections", "status": "found", "type": ARRAY}
+    assert "detections" not in inspect_log(E1)["roles"]                  # an optional role: listed where present
+    assert main(["inspect", str(written["log"]), "--draft-pipeline", str(tmp_path / "d.toml"), "--like", "zhou2021"]) == 0
+    text = (tmp_path / "d.toml").read_text()
+    assert f"# detections: the only {ARRAY} topic: the robot's own boxes" in text
+    assert load_pipeline(tmp_path / "d.toml").topics.detections == "/camera/detections"

@@ -52,8 +52,9 @@ TRAVEL = {
 }
 GT_SCHEMA_IDS = {"fieldeval/ground_truth_plants/1": "gt_plants", "fieldeval/ground_truth_boxes/1": "gt_boxes",
                  "fieldeval/ground_truth_stains/1": "gt_stains"}
-ROLE_ORDER = ("frames", "camera_info", "wheels", "pressure", "pump", "valves", "gt_plants", "gt_boxes",
+ROLE_ORDER = ("frames", "camera_info", "wheels", "pressure", "pump", "valves", "detections", "gt_plants", "gt_boxes",
               "gt_pose", "gt_stains")
+DETECTION_ARRAY = "vision_msgs/msg/Detection2DArray"
 
 
 @dataclass(frozen=True)
@@ -257,6 +258,18 @@ def _ground_truth(v: _Log, base: Pipeline) -> list[RoleDraft]:
     return list(out.values())
 
 
+def _detections(v: _Log) -> list[RoleDraft]:
+    """The robot's own boxes (optional role): bound when one Detection2DArray topic holds them."""
+    found = v.of(DETECTION_ARRAY)
+    if len(found) == 1:
+        return [RoleDraft("detections", found[0], f"the only {DETECTION_ARRAY} topic: the robot's own boxes; "
+                          '[detect] detector = "recorded" replays them instead of re-running the detector')]
+    if found:
+        return [RoleDraft("detections", None, f"{len(found)} {DETECTION_ARRAY} topics: {', '.join(found)}; choose one",
+                          tuple(f"detections = {toml_string(t)}" for t in found))]
+    return []
+
+
 def identify_roles(log: Log, base: Pipeline) -> list[RoleDraft]:
     """Every role of ``log`` that its types and shapes identify (module doc), in the order of
     a pipeline's ``[topics]``. Each binding is checked as a run will check it
@@ -264,7 +277,7 @@ def identify_roles(log: Log, base: Pipeline) -> list[RoleDraft]:
     v = _Log(log, {t: i.msgtype for t, i in sorted(log.topics().items()) if i.message_count > 0})
     frames = _frames(v)
     drafts = [frames, _camera_info(v, base, frames.value if frames.bound else None), _wheels(v, base),
-              _pressure(v), _valves(v, base), *_ground_truth(v, base)]
+              _pressure(v), _valves(v, base), *_detections(v), *_ground_truth(v, base)]
     pump = base.topics.pump
     if v.types.get(pump) in ("std_msgs/msg/Float32", "std_msgs/msg/Float64"):   # by BASE's name: no type tells a duty
         drafts.append(RoleDraft("pump", pump, f"BASE's pump topic, a {v.types[pump]} (PWM duty 0..255)"))
