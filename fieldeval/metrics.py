@@ -47,17 +47,16 @@ def not_clean(metrics: dict) -> tuple[int, int, list[str]]:
     Frames whose stamp was unusable are counted once, as skipped frames."""
     dq = metrics.get("data_quality", {})
     frames_topic = next((t for t, s in dq.get("topics", {}).items() if s.get("msgtype", "").endswith("Image")), None)
+    def entry(topic: str, reasons: dict, what: str, how: str) -> tuple[int, list[str]]:
+        counts = {r: int(n) for r, n in sorted(reasons.items()) if n}
+        total = sum(counts.values())
+        why = ", ".join(f"{n} {r}" for r, n in counts.items())
+        return total, [f"{topic}: {total} {what}{'s' * (total != 1)} {how} ({why})"] if total else []
+
     dropped, parts = 0, []
     for topic, reasons in sorted(dq.get("signal_checks", {}).items()):
-        if topic == frames_topic:
-            continue
-        for reason, n in sorted(reasons.items()):
-            if n:
-                dropped += int(n)
-                parts.append(f"{topic}: {n} sample{'s' * (n != 1)} dropped ({reason})")
-    skipped = 0
-    for reason, n in sorted(dq.get("frames", {}).get("skipped", {}).items()):
-        if n:
-            skipped += int(n)
-            parts.append(f"{frames_topic or 'frames'}: {n} frame{'s' * (n != 1)} skipped ({reason})")
-    return dropped, skipped, parts
+        if topic != frames_topic:
+            n, line = entry(topic, reasons, "sample", "dropped")
+            dropped, parts = dropped + n, parts + line
+    skipped, line = entry(frames_topic or "frames", dq.get("frames", {}).get("skipped", {}), "frame", "skipped")
+    return dropped, skipped, parts + line

@@ -23,8 +23,11 @@ def faulty_log(tmp_path_factory):
 
 
 def test_frame_workers_give_the_outputs_of_one_process(faulty_log, tmp_path):
-    one = run_log(faulty_log, tmp_path / "one")
-    two = run_log(faulty_log, tmp_path / "two", frame_workers=2)
+    skipped = r"/camera/image/compressed: 2 frames skipped \(1 oversized, 1 stamp_went_back\)"   # and said so, in one line
+    with pytest.warns(UserWarning, match=skipped):
+        one = run_log(faulty_log, tmp_path / "one")
+    with pytest.warns(UserWarning, match=skipped):
+        two = run_log(faulty_log, tmp_path / "two", frame_workers=2)
     assert_runs_agree(tmp_path / "one", tmp_path / "two")
     statuses = set(one.table("detect.frames")["status"])
     assert {"ok", "oversized"} <= statuses and len(statuses) >= 3       # the skipped frames went through the workers

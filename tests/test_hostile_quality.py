@@ -46,7 +46,7 @@ def test_dropped_sample_is_said_on_the_terminal(base, tmp_path):
     replayed(res)
     warnings = [ln for ln in res.stderr.splitlines() if ln.startswith("fieldeval: warning:")]
     assert len(warnings) == 1, res.describe()
-    assert h.PRESSURE in warnings[0] and "1 sample dropped (non_finite)" in warnings[0] and "data_quality" in warnings[0]
+    assert h.PRESSURE in warnings[0] and "1 sample dropped (1 non_finite)" in warnings[0] and "data_quality" in warnings[0]
     summary = res.stdout.strip().splitlines()[-1]
     assert summary.endswith(" | not clean: 1 sample dropped (data_quality)"), summary
     clean = run(base, tmp_path / "clean")

@@ -178,7 +178,7 @@ def written(tmp_path_factory):
     extra.append((frames[10][1] + LATENCY_NS, store.serialize_cdr(array_msg(store, between, [bogus]), ARRAY)))
     log = d / "recorded.mcap"
     copy_with_detections(E1, log, extra, store.generate_msgdef(ARRAY, ros_version=2)[0])
-    with pytest.warns(UserWarning, match=r"/camera/image/compressed: 2 frames skipped \(no_detections\)"):
+    with pytest.warns(UserWarning, match=r"/camera/image/compressed: 2 frames skipped \(2 no_detections\)"):
         recorded = run_log(log, d / "run_recorded", pipeline=str(ZHOU), overrides={"detect.detector": "recorded"})
     rerun = run_log(log, d / "run_rerun", pipeline=str(ZHOU))
     return {"dir": d, "log": log, "frames": frames, "kept": kept, "n_plants": n_plants, "n_messages": len(extra),

@@ -407,7 +407,16 @@ def e1_pair(tmp_path_factory):
     d = tmp_path_factory.mktemp("hostile")
     bad = d / "zhou2021_E1_hostile.mcap"
     rewrite_mcap(SAMPLES / "zhou2021_E1.mcap", bad, _hostile_extras)
-    return run_log(SAMPLES / "zhou2021_E1.mcap", d / "clean").metrics, run_log(bad, d / "bad").metrics
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")                   # a clean log: no warning line
+        clean = run_log(SAMPLES / "zhou2021_E1.mcap", d / "clean").metrics
+    # one line, each topic's drops with their reasons (HOSTILE_CHECKS below)
+    with pytest.warns(UserWarning, match=rf"{PRESSURE}: 4 samples dropped \(2 non_finite, 1 out_of_range, "
+                                         rf"1 stamp_outside_log\); .*{WHEELS}: 62 samples dropped .*data_quality"):
+        bad = run_log(bad, d / "bad").metrics
+    return clean, bad
 
 
 def test_hostile_e1_gives_the_metrics_of_e1(e1_pair):
