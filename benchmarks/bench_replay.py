@@ -1,25 +1,36 @@
-"""Replay speed and memory on one core (issue 12), in one run:
+"""Replay speed and memory against the floor of the pipeline's work (issue 22 item 4), in one run.
 
-  * whole process: ``fieldeval run LOG --quiet`` in a fresh process (start-up, imports, numba
-    kernels and all), wall time, x real time, peak RSS;
-  * in-process: ``run_log`` in this (warm) process, with its stage seconds;
-  * decode-only: a plain loop over the same frames (the log reader + ``cv2.imdecode`` at the
-    pipeline's reduced size, the pipeline's decode), and the ratio decode-only / whole process
-    (1.0 = the replay costs no more than decoding its frames);
-  * a table of whole-process time and peak RSS for several log lengths (``--lengths``);
-  * with ``--jobs N``: the whole process with ``-j N`` on the main log (frame workers), on all
-    cores, next to one process on all cores; reported apart from the one-core figures.
+For each log length (``--lengths``, factors of the sample's length):
 
-Times are wall seconds and CPU seconds (user + system of the process; on a shared machine
-the CPU figure is the one that other people's load disturbs least).
+  * floor: a plain loop over the same log, in this process, on one core: every frame read
+    (fieldeval's frame reader, which slices the JPEG out of the CDR), decoded at half size
+    (``cv2.imdecode(IMREAD_REDUCED_COLOR_2)``) and run through a lean ExG + Otsu +
+    connected-components pass (``cv2.transform`` for ExG = 2G - R - B, saturated to uint8,
+    ``cv2.threshold(THRESH_OTSU)``, ``cv2.connectedComponentsWithStats``). Its read / decode /
+    detect seconds are reported apart;
+  * replay: ``fieldeval run LOG --quiet`` as a whole process (start-up, imports, numba kernels,
+    outputs and the registry all in), on one core: wall and CPU seconds, x real time (log
+    seconds / wall seconds), peak RSS (``ru_maxrss`` of the child from ``wait4``: the largest
+    of it and the processes it reaped), and floor / replay (1.0 = the replay costs no more
+    than its frames' decode and detection);
+  * with ``--jobs N`` (default 2), on all cores: ``fieldeval run LOG -j N`` (frame workers)
+    against one process, and ``--many M`` (default 8) links to the same log under M names
+    replayed by one ``fieldeval run L1 .. LM --out D`` with ``-j N`` against ``-j 1`` (each
+    log has its own output folder and stage cache there, so every replay is cold). The 8 logs
+    are copies of one log (links), as benchmarks/bench_executors.py links the sample logs.
 
-Logs are made with ``fieldeval simulate --scenario S --length-factor N --width W --height H
---fps F`` into ``--logs`` (kept there and reused; the 16x one takes minutes to generate).
+Times are wall seconds unless said (CPU = user + system of the process and its reaped
+children). ``--repeat R`` takes the fastest of R runs of each timing. On a shared machine every
+figure is noisy: compare figures only within one run of this script.
 
-Usage (one core):
-    taskset -c 0 .venv/bin/python benchmarks/bench_replay.py [--lengths 1,4,16] [--main 4]
-        [--scenario zhou2021_E2] [--width 640 --height 480 --fps 30] [--logs /tmp/fieldeval-bench] [--jobs 2]
-Targets: >= 30x real time and >= 0.8 of decode-only on the 4x log; peak RSS 10x log <= 1.1x.
+Logs are made once with ``fieldeval simulate --scenario S --length-factor N --width W --height H
+--fps F`` into ``--logs`` and reused (the 16x one takes minutes to generate).
+
+Usage:
+    .venv/bin/python benchmarks/bench_replay.py [--lengths 1,4,16] [--jobs 2] [--many 8] [--repeat 1]
+        [--scenario zhou2021_E2] [--width 640 --height 480 --fps 30] [--logs /tmp/fieldeval-bench] [--json OUT]
+Targets (issue 22, 16x log): floor / replay >= 0.8; -j 2 on one log >= 1.6x; 8 logs -j 2 >= 1.8x;
+peak RSS 16x <= 1.1 x 1x.
 """
 
 from __future__ import annotations
@@ -27,19 +38,17 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shutil
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+TARGETS = {"floor_over_replay": 0.8, "frame_workers_speed_up": 1.6, "many_logs_speed_up": 1.8, "rss_over_1x": 1.1}
 
-def one_core() -> None:
-    """This process (and its children) on one CPU, one OpenCV / BLAS thread."""
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    if hasattr(os, "sched_setaffinity"):
-        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+
+def first_cpu(cpus: set[int] | None) -> set[int] | None:
+    return {min(cpus)} if cpus else None
 
 
 def fieldeval_cmd() -> list[str]:
@@ -69,64 +78,120 @@ def log_span_s(path: Path) -> tuple[float, int]:
         return (log.end_ns - log.start_ns) / 1e9, frames
 
 
-def whole_process(path: Path, jobs: int = 1, cpus: set[int] | None = None) -> dict:
-    """``fieldeval run LOG --quiet [-j jobs]`` in a fresh process (on ``cpus`` if given, else
-    this process's): wall s, CPU s and peak RSS (MiB) of that process (not its workers)."""
+def fieldeval_run(logs: list[Path], jobs: int, cpus: set[int] | None) -> dict:
+    """``fieldeval run LOG... --quiet -j jobs`` in a fresh process on ``cpus``, into a fresh
+    output folder: wall s, CPU s and peak RSS (MiB) of that process."""
     with tempfile.TemporaryDirectory() as out:
-        t0 = time.perf_counter()
         pin = (lambda: os.sched_setaffinity(0, cpus)) if cpus else None
-        p = subprocess.Popen([*fieldeval_cmd(), "run", str(path), "--out", out, "--quiet", "-j", str(jobs)],
+        t0 = time.perf_counter()
+        p = subprocess.Popen([*fieldeval_cmd(), "run", *map(str, logs), "--out", out, "--quiet", "-j", str(jobs)],
                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, preexec_fn=pin)
+        err = p.stderr.read().decode(errors="replace")   # drained as it runs: a full pipe would block the run
         _, status, usage = os.wait4(p.pid, 0)
         wall = time.perf_counter() - t0
-        err = p.stderr.read().decode(errors="replace")
         p.stderr.close()
         p.returncode = os.waitstatus_to_exitcode(status)
         if p.returncode != 0:
-            raise SystemExit(f"fieldeval run {path} failed ({p.returncode}): {err[-2000:]}")
+            raise SystemExit(f"fieldeval run {logs[0]} ... failed ({p.returncode}): {err[-2000:]}")
     return {"wall_s": wall, "cpu_s": usage.ru_utime + usage.ru_stime, "rss_mib": usage.ru_maxrss / 1024}
 
 
-def decode_only(path: Path) -> tuple[float, float]:
-    """Wall and CPU seconds of the plain loop: read every frame, decode it at the pipeline's
-    reduction."""
+def fastest(repeat: int, fn, *a) -> dict:
+    """The run of ``fn(*a)`` with the smallest wall time out of ``repeat``."""
+    return min((fn(*a) for _ in range(max(1, repeat))), key=lambda r: r["wall_s"])
+
+
+def floor_loop(path: Path) -> dict:
+    """The floor: read every frame, decode it at half size, lean ExG + Otsu + connected
+    components with OpenCV. Wall seconds of each part, and what it found (so nothing is
+    optimized away)."""
     import cv2
     import numpy as np
 
     from fieldeval.logs import images
     from fieldeval.logs.reader import open_log
 
-    try:
-        from fieldeval.logs.decode import decode_frame, decode_reduction_for
-    except ImportError:                                  # before the decode module split
-        from fieldeval.stages.detect import decode_frame, decode_reduction_for
-    from fieldeval.config import load_pipeline
-    from fieldeval.run import pipeline_for_log
-
     cv2.setNumThreads(1)
+    exg = np.array([[-1.0, 2.0, -1.0]], np.float32)        # BGR -> 2G - R - B
+    t_read = t_dec = t_det = 0.0
+    n_frames = n_blobs = 0
+    t0 = time.perf_counter()
     with open_log(path) as log:
-        pipe = load_pipeline(pipeline_for_log(log, None))
-        detect = pipe.detect if hasattr(pipe, "detect") else pipe["detect"]
-        reduction = decode_reduction_for(next(images.iter_frames(log)), detect)
-    t0, c0 = time.perf_counter(), time.process_time()
-    n = 0
-    with open_log(path) as log:
-        for frame in images.iter_frames(log):
-            img = decode_frame(frame, reduction)
-            n += img is not None and bool(np.any(img[:1, :1] >= 0))
-    return time.perf_counter() - t0, time.process_time() - c0
+        frames = images.iter_frames(log)
+        while True:
+            a = time.perf_counter()
+            frame = next(frames, None)
+            b = time.perf_counter()
+            t_read += b - a
+            if frame is None:
+                break
+            img = cv2.imdecode(np.frombuffer(frame.data, np.uint8), cv2.IMREAD_REDUCED_COLOR_2)
+            c = time.perf_counter()
+            g = cv2.transform(img, exg)
+            _, mask = cv2.threshold(g, 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
+            n, _, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+            n_blobs += int(np.count_nonzero(stats[1:, cv2.CC_STAT_AREA] >= 10))
+            d = time.perf_counter()
+            t_dec += c - b
+            t_det += d - c
+            n_frames += 1
+    return {"wall_s": time.perf_counter() - t0, "read_s": t_read, "decode_s": t_dec, "detect_s": t_det,
+            "frames": n_frames, "blobs": n_blobs}
 
 
-def in_process(path: Path) -> tuple[float, float, dict]:
-    """Wall and CPU seconds of ``run_log`` in this process, and its stage seconds."""
-    from fieldeval.run import run_log
+def many_logs(path: Path, copies: int, jobs: int, cpus: set[int] | None, repeat: int) -> dict:
+    """``copies`` links to one log replayed by one ``fieldeval run`` with ``-j jobs`` and ``-j 1``."""
+    with tempfile.TemporaryDirectory() as tmp:
+        links = []
+        for k in range(copies):
+            links.append(Path(tmp) / f"{path.stem}_{k}.mcap")
+            os.symlink(path.resolve(), links[-1])
+        one = fastest(repeat, fieldeval_run, links, 1, cpus)
+        par = fastest(repeat, fieldeval_run, links, jobs, cpus)
+    return {"logs": copies, "jobs": jobs, "one_process_s": one["wall_s"], "jobs_s": par["wall_s"],
+            "speed_up": one["wall_s"] / par["wall_s"]}
 
-    with tempfile.TemporaryDirectory() as out:
-        t0, c0 = time.perf_counter(), time.process_time()
-        m = run_log(path, out)
-        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-    m = getattr(m, "metrics", m)
-    return wall, cpu, m["performance"]["stage_seconds"]
+
+def one_length(args, factor: float, log: Path, all_cpus: set[int] | None) -> dict:
+    dur, frames = log_span_s(log)
+    floor = min((floor_loop(log) for _ in range(max(1, args.repeat))), key=lambda r: r["wall_s"])
+    rep = fastest(args.repeat, fieldeval_run, [log], 1, first_cpu(all_cpus))
+    row = {"length_factor": factor, "log": log.name, "frames": frames, "duration_s": dur, "floor": floor,
+           "replay": rep, "floor_over_replay": floor["wall_s"] / rep["wall_s"], "x_realtime": dur / rep["wall_s"],
+           "floor_ms_per_frame": 1e3 * floor["wall_s"] / max(frames, 1)}
+    if args.jobs > 1:
+        one = fastest(args.repeat, fieldeval_run, [log], 1, all_cpus)
+        par = fastest(args.repeat, fieldeval_run, [log], args.jobs, all_cpus)
+        row["frame_workers"] = {"jobs": args.jobs, "one_process_s": one["wall_s"], "jobs_s": par["wall_s"],
+                                "speed_up": one["wall_s"] / par["wall_s"], "x_realtime": dur / par["wall_s"],
+                                "rss_mib": par["rss_mib"]}
+        if args.many > 1:
+            row["many_logs"] = many_logs(log, args.many, args.jobs, all_cpus, args.repeat)
+    return row
+
+
+def print_table(res: dict) -> None:
+    rows, jobs = res["lengths"], res["jobs"]
+    one_log, many = f"-j{jobs} 1 log", f"{res['many']} logs -j{jobs}"
+    print(f"\n{'length':>6} {'frames':>6} {'log s':>6} | {'floor s':>7} {'read':>5} {'dec':>5} {'det':>5} | "
+          f"{'replay s':>8} {'CPU s':>6} {'floor/rep':>9} {'x real':>6} {'RSS MiB':>7} {'/1x':>5} | "
+          f"{one_log:>10} {many:>12}")
+    for r in rows:
+        f, p = r["floor"], r["replay"]
+        fw = r.get("frame_workers")
+        ml = r.get("many_logs")
+        print(f"{r['length_factor']:6g} {r['frames']:6d} {r['duration_s']:6.1f} | {f['wall_s']:7.2f} {f['read_s']:5.2f} "
+              f"{f['decode_s']:5.2f} {f['detect_s']:5.2f} | {p['wall_s']:8.2f} {p['cpu_s']:6.2f} "
+              f"{r['floor_over_replay']:9.2f} {r['x_realtime']:6.1f} {p['rss_mib']:7.0f} {r['rss_over_first']:5.2f} | "
+              + (f"{fw['speed_up']:9.2f}x" if fw else f"{'-':>10}") + " "
+              + (f"{ml['speed_up']:11.2f}x" if ml else f"{'-':>12}"))
+    for r in rows:
+        if "frame_workers" in r:
+            fw, ml = r["frame_workers"], r.get("many_logs")
+            print(f"{r['length_factor']:g}x, all {res['cpus']} cores: one process {fw['one_process_s']:.2f} s, -j {jobs} "
+                  f"{fw['jobs_s']:.2f} s" + (f"; {ml['logs']} logs: -j 1 {ml['one_process_s']:.2f} s, -j {jobs} "
+                                              f"{ml['jobs_s']:.2f} s" if ml else ""))
+    print("targets (16x log): " + ", ".join(f"{k} {'>=' if k != 'rss_over_1x' else '<='} {v}" for k, v in TARGETS.items()))
 
 
 def main() -> None:
@@ -136,63 +201,30 @@ def main() -> None:
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--height", type=int, default=480)
     ap.add_argument("--fps", type=float, default=30.0)
-    ap.add_argument("--lengths", default="1,4,16", help="length factors of the RSS/time table")
-    ap.add_argument("--main", type=float, default=4.0, help="length factor of the headline figures")
+    ap.add_argument("--lengths", default="1,4,16", help="length factors of the logs (default 1,4,16)")
     ap.add_argument("--logs", default=str(Path(tempfile.gettempdir()) / "fieldeval-bench"),
                     help="folder of the generated logs (reused)")
+    ap.add_argument("--jobs", type=int, default=2, help="-j of the all-cores figures (0 or 1: none)")
+    ap.add_argument("--many", type=int, default=8, help="logs of the many-logs figure (0 or 1: none)")
+    ap.add_argument("--repeat", type=int, default=1, help="take the fastest of this many runs of each timing")
     ap.add_argument("--json", metavar="OUT", help="also write the figures as JSON")
-    ap.add_argument("--jobs", type=int, default=0, help="also time -j JOBS (frame workers) on all cores")
     args = ap.parse_args()
+    os.environ.setdefault("OMP_NUM_THREADS", "1")          # one OpenCV / BLAS thread per process
     all_cpus = set(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
-    one_core()
+    if all_cpus:
+        os.sched_setaffinity(0, first_cpu(all_cpus))      # the floor loop on one core, like the replay
     lengths = [float(v) for v in args.lengths.split(",") if v.strip()]
-    logs = {f: make_log(args, f) for f in sorted(set(lengths) | {args.main})}
-
-    main_log = logs[args.main]
-    dur, frames = log_span_s(main_log)
-    whole = whole_process(main_log)
-    t_dec, c_dec = decode_only(main_log)
-    t_in, c_in, stages = in_process(main_log)
-    t_in2, c_in2, stages2 = in_process(main_log)          # warm: numba kernels and caches loaded
-    res = {"log": main_log.name, "frames": frames, "duration_s": dur,
-           "whole_process_s": whole["wall_s"], "whole_process_cpu_s": whole["cpu_s"],
-           "whole_process_x_realtime": dur / whole["wall_s"], "whole_process_x_realtime_cpu": dur / whole["cpu_s"],
-           "in_process_s": t_in, "in_process_cpu_s": c_in, "in_process_warm_s": t_in2, "in_process_warm_cpu_s": c_in2,
-           "decode_only_s": t_dec, "decode_only_cpu_s": c_dec,
-           "ratio_decode_over_whole": t_dec / whole["wall_s"], "ratio_decode_over_whole_cpu": c_dec / whole["cpu_s"],
-           "ratio_decode_over_in_process_cpu": c_dec / c_in2,
-           "stage_seconds": stages, "stage_seconds_warm": stages2, "table": []}
-    print(f"log {main_log.name}: {frames} frames, {dur:.1f} s  (wall s / CPU s of the process)")
-    print(f"whole process : {whole['wall_s']:7.2f} s / {whole['cpu_s']:6.2f} s = {dur / whole['wall_s']:5.1f}x / "
-          f"{dur / whole['cpu_s']:5.1f}x real time, peak RSS {whole['rss_mib']:.0f} MiB")
-    print(f"in process    : {t_in:7.2f} s / {c_in:6.2f} s first, {t_in2:.2f} s / {c_in2:.2f} s again")
-    print(f"decode only   : {t_dec:7.2f} s / {c_dec:6.2f} s; ratio decode/whole {t_dec / whole['wall_s']:.2f} / "
-          f"{c_dec / whole['cpu_s']:.2f}, decode/in-process (again, CPU) {c_dec / c_in2:.2f}")
-    print("stage seconds :", {k: round(v, 3) for k, v in stages.items()})
-    print("  (again)     :", {k: round(v, 3) for k, v in stages2.items()})
-    print(f"{'length':>6} {'frames':>7} {'log s':>7} {'wall s':>7} {'CPU s':>7} {'x real':>7} {'x CPU':>7} "
-          f"{'RSS MiB':>8} {'RSS / 1st':>9}")
-    first = None
+    res = {"scenario": args.scenario, "size": [args.width, args.height], "fps": args.fps, "jobs": args.jobs,
+           "many": args.many, "cpus": len(all_cpus or ()), "repeat": args.repeat, "targets": TARGETS, "lengths": []}
     for f in lengths:
-        d, n = log_span_s(logs[f])
-        w = whole if f == args.main else whole_process(logs[f])
-        first = first or w["rss_mib"]
-        row = {"length_factor": f, "frames": n, "duration_s": d, **w, "x_realtime": d / w["wall_s"],
-               "x_realtime_cpu": d / w["cpu_s"]}
-        res["table"].append(row)
-        print(f"{f:6g} {n:7d} {d:7.1f} {w['wall_s']:7.2f} {w['cpu_s']:7.2f} {d / w['wall_s']:7.1f} "
-              f"{d / w['cpu_s']:7.1f} {w['rss_mib']:8.0f} {w['rss_mib'] / first:9.2f}")
-    if args.jobs > 1:
-        serial = whole_process(main_log, 1, all_cpus)
-        par = whole_process(main_log, args.jobs, all_cpus)
-        res["frame_workers"] = {"jobs": args.jobs, "cpus": len(all_cpus or ()), "one_process_s": serial["wall_s"],
-                                "frame_workers_s": par["wall_s"], "speed_up": serial["wall_s"] / par["wall_s"]}
-        print(f"all {len(all_cpus or ())} cores: one process {serial['wall_s']:.2f} s, -j {args.jobs} "
-              f"{par['wall_s']:.2f} s: {serial['wall_s'] / par['wall_s']:.2f}x ({dur / par['wall_s']:.1f}x real time)")
+        row = one_length(args, f, make_log(args, f), all_cpus)
+        row["rss_over_first"] = row["replay"]["rss_mib"] / (res["lengths"] or [row])[0]["replay"]["rss_mib"]
+        res["lengths"].append(row)
+        print(f"{f:g}x: floor {row['floor']['wall_s']:.2f} s, replay {row['replay']['wall_s']:.2f} s "
+              f"(floor / replay {row['floor_over_replay']:.2f})", flush=True)
+    print_table(res)
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=1) + "\n")
-    if shutil.which("taskset") is None and not hasattr(os, "sched_setaffinity"):
-        print("note: could not pin to one core on this system")
 
 
 if __name__ == "__main__":

@@ -97,7 +97,7 @@ def test_headline_metrics_equal_the_native_logs(runs):
     close(rec_w["overall"], rec_g["overall"], FLOAT32_BAR, "control.recorded.overall")
     for k in ("mean_pressure_psi", "snr_db"):
         close(rec_w[k], rec_g[k], FLOAT32_BAR, f"control.recorded.{k}")
-    assert len(rec_w["events"]) == len(rec_g["events"])
+    assert rec_w["n_events"] == rec_g["n_events"] > 0 and "events" not in rec_w   # the rows: control.events
     assert got["spray_deviation"]["pose_source"] == want["spray_deviation"]["pose_source"]
     assert got["detection"] == want["detection"]         # unavailable in both: no per-frame boxes
 

@@ -50,6 +50,24 @@ def test_a_classical_replay_imports_no_heavy_package(tmp_path):
     assert not mods & set(HEAVY), mods & set(HEAVY)
     assert not mods & set(WATCHED), mods & set(WATCHED)
     assert "numba" not in mods                                  # a short log: the Python kernels
+    assert "duckdb" not in mods                                 # run_log keeps no registry
+
+
+def test_the_cli_run_imports_duckdb_only_to_write_the_registry(tmp_path):
+    """``fieldeval run LOG``: duckdb is not imported until the run is done and its registry
+    row is written (issue 22 item 2)."""
+    out = tmp_path / "out"
+    code = ("import sys\nimport fieldeval.runs.registry as reg\n"
+            "seen = {}\n_record = reg.record_runs\n"
+            "def record_runs(*a, **k):\n"                 # what is imported when the registry is written
+            "    seen['before'] = sorted(m for m in sys.modules if m.split('.')[0] == 'duckdb')\n"
+            "    return _record(*a, **k)\n"
+            "reg.record_runs = record_runs\n"
+            "from fieldeval.cli import main\n"
+            f"assert main(['run', {str(ROOT / 'sample_logs' / 'zhou2021_E1.mcap')!r}, '--out', {str(out)!r}, '-q']) == 0\n"
+            "assert seen['before'] == [], seen\n")
+    mods = imported_after(code)
+    assert "duckdb" in mods and (out / "runs.duckdb").is_file()     # written after the run
 
 
 def test_cli_option_constants_equal_their_modules():

@@ -19,7 +19,6 @@ def _progress(log_name: str):
 def cmd_run(args: argparse.Namespace) -> int:
     from ..executors import output_dirs, run_logs
     from ..run import RunFailure, run_log
-    from ..runs.registry import record_runs
 
     logs = [Path(p) for p in args.logs]
     _check_pipeline_arg(args.pipeline)
@@ -34,6 +33,8 @@ def cmd_run(args: argparse.Namespace) -> int:
                       keep=[registry, registry.with_name(registry.name + ".wal")], frame_workers=args.jobs,
                       overrides=overrides)
         print(f"fieldeval run: {logs[0]} -> {outs[0]}/metrics.json, {run.pipeline_line()}", file=sys.stderr)
+        from ..runs.registry import record_runs  # the registry (and duckdb) only once the run is done
+
         (run_id,) = record_runs([run], registry)
         print(f"fieldeval run: registry {registry} (run {run_id})", file=sys.stderr)
         print(summary_line(logs[0].name, run.metrics))
@@ -55,6 +56,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     results = run_logs(logs, Path(args.out), pipeline=args.pipeline, cache_dir=args.cache, jobs=args.jobs,
                        on_done=done, salvage=args.salvage, scheduler=args.scheduler)
+    from ..runs.registry import record_runs
+
     recorded = record_runs(results, registry)
     print(f"fieldeval run: registry {registry} ({len(recorded)} runs recorded)", file=sys.stderr)
     failed = sum(isinstance(r, RunFailure) for r in results)

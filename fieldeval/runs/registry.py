@@ -9,8 +9,9 @@ A row is read from a run folder (``metrics.json`` + ``manifest.json``, as writte
   tables) and ``started_at`` (UTC), the only wall-clock column apart from ``performance.*``.
 - every scalar of metrics.json as a column named by its dotted path
   (``spray_deviation.pooled_mm.RMSE``); a list of scalars gives one column per element
-  (``correct_spray.rate_ci95.0``, ``.1``); lists of records (``control.*.events``) stay in
-  metrics.json only. The wall-clock ``performance`` section keeps its ``performance.``
+  (``correct_spray.rate_ci95.0``, ``.1``); lists of records are left out (the per-switch
+  control events are the stage table ``control.events``, and a run written before control
+  stage version 2 kept them in metrics.json as ``control.*.events``). The wall-clock ``performance`` section keeps its ``performance.``
   prefix, so ``"performance.%"`` columns are the only ones that differ between two runs of
   the same inputs.
 

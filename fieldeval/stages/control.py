@@ -45,17 +45,56 @@ def boom_params(cfg: Pipeline) -> boom.BoomParams:
     return params
 
 
+#: Columns of the per-switch table ``control.events`` (docs/metrics.md "Pressure control"):
+#: ``trace`` = whose pressure (``recorded`` or a re-simulated controller), the rest as
+#: fieldeval.hydraulics.replay.evaluate_pressure gives each event (``opened`` / ``closed``:
+#: the nozzle indices, comma-separated).
+EVENT_COLUMNS: dict[str, str] = {
+    "trace": "str", "t_ns": "int64", "n_open_before": "int64", "n_open_after": "int64", "opened": "str",
+    "closed": "str", "duration_s": "float64", "ISE": "float64", "IAE": "float64", "ITSE": "float64",
+    "ITAE": "float64", "peak_deviation_psi": "float64", "peak_deviation_pct": "float64", "peak_time_s": "float64",
+    "recovery_time_s": "float64",
+}
+
 #: What the stage returns (checked by the runner: fieldeval.stages.graph.Table).
 OUTPUTS: dict[str, Output] = {
     "flow": Table({"t_ns": "int64", "pressure_pa": "float64", "target_lpm": "float64",
                    "broadcast_lpm": "float64"}, optional=True),
+    "events": Table(EVENT_COLUMNS, optional=True),
     "metrics": Record(),
 }
 
 
-@stage(version=1, sections=("pipeline", "rig", "actuate", "control"), outputs=OUTPUTS)
+def _traces(metrics: dict) -> list[tuple[str, dict]]:
+    """(trace name, its evaluation) for the recorded pressure and each re-simulated controller
+    that has per-switch events."""
+    res = metrics.get("resimulated", {})
+    named = [("recorded", metrics.get("recorded", {}))] + [(k, v) for k, v in res.items() if isinstance(v, dict)]
+    return [(name, part) for name, part in named if "events" in part]
+
+
+def events_table(metrics: dict) -> pd.DataFrame:
+    """Move every trace's per-switch ``events`` list out of the control ``metrics`` (in place;
+    ``n_events`` stays there) into one table, traces in metrics order, events in time order
+    (issue 22: metrics.json stays a summary, not a record per valve switch)."""
+    cols: dict[str, list] = {c: [] for c in EVENT_COLUMNS}
+    for name, part in _traces(metrics):
+        events = part.pop("events")
+        part["n_events"] = len(events)
+        for ev in events:
+            cols["trace"].append(name)
+            for c in EVENT_COLUMNS:
+                if c in ("opened", "closed"):
+                    cols[c].append(",".join(str(int(i)) for i in ev[c]))
+                elif c != "trace":
+                    cols[c].append(ev[c])
+    return pd.DataFrame({c: pd.Series(v, dtype=EVENT_COLUMNS[c]) for c, v in cols.items()})
+
+
+@stage(version=2, sections=("pipeline", "rig", "actuate", "control"), outputs=OUTPUTS)
 def control(read: dict, schedule: dict, cfg: Pipeline) -> dict:
     """``metrics``: the control section of metrics.json with the replay's hydraulic volume;
+    ``events``: the per-switch indices of every pressure trace (:func:`events_table`);
     ``flow``: the targeted and broadcast flow through the hydraulics over time (Fig 16)."""
     c = cfg.control
     if not c.enabled:
@@ -66,7 +105,7 @@ def control(read: dict, schedule: dict, cfg: Pipeline) -> dict:
     metrics = replay.control_metrics(read.get("pressure"), read.get("valves"), p_ref, params,
                                      controllers=tuple(c.controllers), seed=seed)
     intervals = schedule["intervals"]
-    out: dict = {"metrics": metrics}
+    out: dict = {"metrics": metrics, "events": events_table(metrics)}
     if len(intervals):
         # broadcast over the same stretch as the orifice model: from the first command until
         # the last valve has closed (last close + t_e + Y2), not a second beyond it
