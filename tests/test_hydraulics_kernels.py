@@ -193,7 +193,13 @@ def test_segment_filter_bit_identical_to_scipy(monkeypatch, order, fs, fc):
         monkeypatch.setenv(kernels.NO_NUMBA_ENV, "1")
         py = lowpass_segments(x, bounds, fs, fc, order=order)
         monkeypatch.delenv(kernels.NO_NUMBA_ENV)
-        assert same(nb, ref) and same(py, ref)
+        if order == 1:
+            # first order: numpy scans (indices._filtfilt_first_order) sum in another order than
+            # scipy's loop: measured <= 2.3e-15 relative on 1 kHz and 100 Hz records; 1e-13 allows
+            # for longer records (the scan's rounding grows with log2 of the length)
+            assert same(nb, py) and np.allclose(py, ref, rtol=1e-13, atol=0.0)
+        else:
+            assert same(nb, ref) and same(py, ref)
         # and the kernel's own Python path (lists), against scipy's sosfiltfilt directly
         sos = butter(order, fc, fs=fs, output="sos")
         b = np.asarray(bounds)

@@ -55,20 +55,38 @@ def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         return np.where(union > 0.0, inter / np.where(union > 0.0, union, 1.0), 0.0)
 
 
-def _greedy(iou: np.ndarray, ignore: np.ndarray, threshold: float) -> np.ndarray:
-    """For detections (rows, already in score order) the matched GT column or -1."""
-    n_det, n_gt = iou.shape
-    taken = np.zeros(n_gt, bool)
+def _pair_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """IoU of the boxes ``a[k]`` and ``b[k]`` pairwise, the operations of :func:`box_iou`."""
+    iw = np.clip(np.minimum(a[:, 2], b[:, 2]) - np.maximum(a[:, 0], b[:, 0]), 0.0, None)
+    ih = np.clip(np.minimum(a[:, 3], b[:, 3]) - np.maximum(a[:, 1], b[:, 1]), 0.0, None)
+    inter = iw * ih
+    union = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1]) + (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1]) - inter
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(union > 0.0, inter / np.where(union > 0.0, union, 1.0), 0.0)
+
+
+def _greedy_all(d_rank: np.ndarray, pair_d: np.ndarray, pair_g: np.ndarray, iou: np.ndarray, ignore: np.ndarray,
+                threshold: float, n_det: int, n_gt: int) -> np.ndarray:
+    """COCOeval's greedy matching (module doc) in every frame at once: the k-th detection (score
+    order) of all frames in one numpy step, since frames share no boxes. ``pair_d``/``pair_g``:
+    every (detection, ground truth) of the same frame, ``pair_g`` a position in the frame's
+    ground truth in input-row order; returns each detection's matched ``pair_g`` entry or -1."""
     match = np.full(n_det, -1, np.int64)
-    for d in range(n_det):
-        ok = ~taken & (iou[d] >= threshold)
-        for pool in (ok & ~ignore, ok & ignore):
-            if pool.any():
-                cand = np.where(pool, iou[d], -1.0)
-                g = int(np.argmax(cand))  # first maximum: lowest GT row on ties
-                match[d] = g
-                taken[g] = True
-                break
+    taken = np.zeros(n_gt, bool)
+    rank = d_rank[pair_d]
+    ok = iou >= threshold
+    order = np.argsort(rank, kind="stable")
+    bounds = np.searchsorted(rank[order], np.arange(int(d_rank.max()) + 2 if n_det else 1))
+    for r in range(len(bounds) - 1):
+        sel = order[bounds[r]:bounds[r + 1]]
+        sel = sel[ok[sel] & ~taken[pair_g[sel]]]
+        if sel.size == 0:
+            continue
+        # per detection: regular boxes before truncated ones, highest IoU, lowest GT row
+        sel = sel[np.lexsort((pair_g[sel], -iou[sel], ignore[pair_g[sel]], pair_d[sel]))]
+        first = sel[np.unique(pair_d[sel], return_index=True)[1]]
+        match[pair_d[first]] = pair_g[first]
+        taken[pair_g[first]] = True
     return match
 
 
@@ -79,7 +97,8 @@ def match_detections(dets: pd.DataFrame, gts: pd.DataFrame, iou_threshold: float
     outcome``. ``det_index`` / ``gt_index`` are input row positions (-1 = none),
     ``plant_id`` -1 for an unmatched detection, ``iou`` NaN without a match, ``outcome`` one
     of ``tp, fp, fn, ignored``. Rows are ordered by frame, then detections by descending
-    score, then unmatched ground truth by input row.
+    score, then unmatched ground truth by input row. All frames are matched at once
+    (:func:`_greedy_all`), with the same result as a loop over frames.
     """
     if not 0.0 < iou_threshold <= 1.0:
         raise FieldevalError(f"iou_threshold must be in (0, 1], got {iou_threshold}")
@@ -97,39 +116,38 @@ def match_detections(dets: pd.DataFrame, gts: pd.DataFrame, iou_threshold: float
 
     d_order = np.lexsort((np.arange(len(dets)), -score, d_frame))
     g_order = np.lexsort((np.arange(len(gts)), g_frame))
-    d_frames_sorted, g_frames_sorted = d_frame[d_order], g_frame[g_order]
-    cols: dict[str, list] = {c: [] for c in MATCH_COLUMNS}
+    fd, fg, ign = d_frame[d_order], g_frame[g_order], g_ign[g_order]
+    n_det, n_gt = d_order.size, g_order.size
+    lo, hi = np.searchsorted(fg, fd, "left"), np.searchsorted(fg, fd, "right")
+    n_pairs = hi - lo
+    p_start = np.cumsum(n_pairs) - n_pairs
+    pair_d = np.repeat(np.arange(n_det), n_pairs)
+    pair_g = lo[pair_d] + np.arange(pair_d.size) - p_start[pair_d]
+    iou = _pair_iou(db[d_order][pair_d], gb[g_order][pair_g])
+    d_rank = np.arange(n_det) - np.searchsorted(fd, fd, "left")
+    match = _greedy_all(d_rank, pair_d, pair_g, iou, ign, iou_threshold, n_det, n_gt)
 
-    def emit(f, di, gi, pid, sc, iou, outcome):
-        for c, v in zip(MATCH_COLUMNS, (f, di, gi, pid, sc, iou, outcome)):
-            cols[c].append(v)
-
-    for f in np.union1d(d_frame, g_frame):
-        di = d_order[np.searchsorted(d_frames_sorted, f, "left"):np.searchsorted(d_frames_sorted, f, "right")]
-        gi = g_order[np.searchsorted(g_frames_sorted, f, "left"):np.searchsorted(g_frames_sorted, f, "right")]
-        iou = box_iou(db[di], gb[gi])
-        match = _greedy(iou, g_ign[gi], iou_threshold)
-        for k, d in enumerate(di):
-            m = match[k]
-            if m < 0:
-                emit(int(f), int(d), -1, -1, float(score[d]), math.nan, "fp")
-            else:
-                g = gi[m]
-                emit(int(f), int(d), int(g), int(g_pid[g]), float(score[d]), float(iou[k, m]),
-                     "ignored" if g_ign[g] else "tp")
-        matched = set(match[match >= 0].tolist())
-        for m, g in enumerate(gi):
-            if m not in matched:
-                emit(int(f), -1, int(g), int(g_pid[g]), math.nan, math.nan, "ignored" if g_ign[g] else "fn")
-
+    hit = match >= 0
+    m = np.where(hit, match, 0)
+    taken = np.zeros(n_gt, bool)
+    taken[match[hit]] = True
+    free = np.flatnonzero(~taken)
+    det_iou = np.full(n_det, math.nan)
+    det_iou[hit] = iou[p_start[hit] + match[hit] - lo[hit]]
+    det_out = np.where(hit, np.where(ign[m], "ignored", "tp") if n_gt else "fp", "fp")
+    frame = np.concatenate([fd, fg[free]])
+    row = np.lexsort((np.arange(frame.size), np.r_[np.zeros(n_det, np.int64), np.ones(free.size, np.int64)], frame))
+    g_of_det = np.where(hit, g_order[m] if n_gt else -1, -1)
     return pd.DataFrame({
-        "frame_index": np.asarray(cols["frame_index"], np.int64),
-        "det_index": np.asarray(cols["det_index"], np.int64),
-        "gt_index": np.asarray(cols["gt_index"], np.int64),
-        "plant_id": np.asarray(cols["plant_id"], np.int64),
-        "score": np.asarray(cols["score"], float),
-        "iou": np.asarray(cols["iou"], float),
-        "outcome": pd.Series(cols["outcome"], dtype=object),
+        "frame_index": frame[row],
+        "det_index": np.concatenate([d_order, np.full(free.size, -1, np.int64)])[row].astype(np.int64),
+        "gt_index": np.concatenate([g_of_det, g_order[free]])[row].astype(np.int64),
+        "plant_id": np.concatenate([np.where(hit, g_pid[g_of_det] if n_gt else -1, -1), g_pid[g_order[free]]])[row]
+        .astype(np.int64),
+        "score": np.concatenate([score[d_order], np.full(free.size, math.nan)])[row],
+        "iou": np.concatenate([det_iou, np.full(free.size, math.nan)])[row],
+        "outcome": pd.Series(np.concatenate([det_out, np.where(ign[free], "ignored", "fn")])[row].tolist(),
+                             dtype=object),
     })
 
 

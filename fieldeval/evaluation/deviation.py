@@ -232,3 +232,29 @@ def shared_band_deviations(plants: pd.DataFrame, bands: pd.DataFrame, groups: pd
                      round(1000.0 * (b_hi[band].max() - hi), _MM_DECIMALS)))
     return pd.DataFrame(rows, columns=["group", "n_plants", "n_bands", "d_l_mm", "d_u_mm"]).astype(
         {"group": "int64", "n_plants": "int64", "n_bands": "int64", "d_l_mm": float, "d_u_mm": float})
+
+
+def stain_edge_errors_m(bands: pd.DataFrame, stains: pd.DataFrame) -> np.ndarray:
+    """Edge errors (m) of modelled bands against measured stains: for each stain (by nozzle,
+    then row), the band of its nozzle that overlaps it most (the first on ties), if the overlap
+    is positive, gives ``y_start(band) - y_start(stain)`` and ``y_end(band) - y_end(stain)``, in
+    that order. All (stain, band) pairs of a nozzle at once, in numpy."""
+    s_order = np.argsort(stains["nozzle"].to_numpy(np.int64), kind="stable")
+    b_order = np.argsort(bands["nozzle"].to_numpy(np.int64), kind="stable")
+    s_noz = stains["nozzle"].to_numpy(np.int64)[s_order]
+    b_noz = bands["nozzle"].to_numpy(np.int64)[b_order]
+    y0, y1 = stains["y_start_m"].to_numpy(float)[s_order], stains["y_end_m"].to_numpy(float)[s_order]
+    b0, b1 = bands["y_start_m"].to_numpy(float)[b_order], bands["y_end_m"].to_numpy(float)[b_order]
+    lo, n = np.searchsorted(b_noz, s_noz, "left"), np.searchsorted(b_noz, s_noz, "right")
+    n -= lo
+    has = np.flatnonzero(n > 0)
+    start = np.cumsum(n[has]) - n[has]
+    ps = np.repeat(has, n[has])                             # the stain of each (stain, band) pair
+    pb = lo[ps] + np.arange(ps.size) - np.repeat(start, n[has])
+    overlap = np.minimum(b1[pb], y1[ps]) - np.maximum(b0[pb], y0[ps])
+    best = np.maximum.reduceat(overlap, start) if ps.size else overlap
+    first_max = np.where(overlap == best[np.repeat(np.arange(has.size), n[has])], np.arange(ps.size), ps.size)
+    k = pb[np.minimum.reduceat(first_max, start)] if ps.size else pb
+    ok = best > 0
+    st = has[ok]
+    return np.column_stack([b0[k[ok]] - y0[st], b1[k[ok]] - y1[st]]).ravel()

@@ -180,11 +180,65 @@ def sos_and_zi(order: int, cutoff_hz: float, fs_hz: float) -> tuple[np.ndarray, 
     return sos, sosfilt_zi(sos)
 
 
+def _first_order_scan(u: np.ndarray, c: float, start: np.ndarray) -> np.ndarray:
+    """``y[i] = c y[i-1] + u[i]``, restarted (``y[i] = u[i]``) where ``start`` is true (and at 0),
+    as a Hillis-Steele scan: log2(n) numpy passes instead of n Python steps. Summation order
+    differs from the sequential loop, so the result agrees with it to a few ulp, not bit for bit."""
+    y = u.copy()
+    a = np.where(start, 0.0, c)
+    a[0] = 0.0
+    s = 1
+    while s < y.size and a[s:].any():
+        y[s:] += a[s:] * y[:-s]
+        a[s:] = a[s:] * a[:-s]
+        s *= 2
+    return y
+
+
+def _filtfilt_first_order(sos: np.ndarray, zi: np.ndarray, x: np.ndarray, starts: np.ndarray, ends: np.ndarray,
+                          edges: np.ndarray) -> np.ndarray:
+    """``kernels.filtfilt_segments`` for one first-order section (b2 = a2 = 0), vectorized over
+    all segments at once: the even extensions laid end to end, the forward pass as one scan,
+    the backward pass as one scan of the reversed buffer (its segments reversed, in reverse
+    order). Agrees with scipy's ``sosfiltfilt`` to ~1e-15 relative (summation order)."""
+    b0, b1, a1, z0 = float(sos[0, 0]), float(sos[0, 1]), float(sos[0, 4]), float(zi[0, 0])
+    out = x.copy()                                       # segments under 8 samples: unfiltered
+    long_ = (ends - starts) >= 8
+    st, m, e = starts[long_], (ends - starts)[long_], edges[long_]
+    if st.size == 0:
+        return out
+    n_ext = m + 2 * e
+    first = np.cumsum(n_ext) - n_ext                     # where each extension starts in the buffer
+    seg = np.repeat(np.arange(st.size), n_ext)
+    i = np.arange(seg.size) - first[seg]                 # index inside the extension
+    ee, mm, aa = e[seg], m[seg], st[seg]
+    src = np.where(i < ee, aa + ee - i, np.where(i < ee + mm, aa + i - ee, aa + mm - 2 - (i - ee - mm)))
+    head = np.zeros(seg.size, bool)
+    head[first] = True
+
+    def one_pass(v: np.ndarray, is_start: np.ndarray) -> np.ndarray:
+        u = np.empty_like(v)
+        u[0] = (b0 + z0) * v[0]
+        u[1:] = b0 * v[1:] + b1 * v[:-1]
+        u[is_start] = b0 * v[is_start] + z0 * v[is_start]
+        return _first_order_scan(u, -a1, is_start)
+
+    fwd = one_pass(x[src], head)
+    tail = np.zeros(seg.size, bool)
+    tail[first + n_ext - 1] = True
+    bwd = one_pass(fwd[::-1].copy(), tail[::-1].copy())[::-1]
+    keep = (i >= ee) & (i < ee + mm)
+    out[aa[keep] + i[keep] - ee[keep]] = bwd[keep]
+    return out
+
+
 def lowpass_segments(x, bounds, fs_hz: float, cutoff_hz: float, order: int = 2, padtype: str = "even") -> np.ndarray:
     """``lowpass`` (zero-phase) of each segment ``x[bounds[k]:bounds[k + 1]]`` separately;
-    segments of fewer than 8 samples are copied unfiltered. With even padding, one pass of
-    ``kernels.filtfilt_segments`` over all segments (bit-identical to scipy's ``sosfiltfilt``;
-    compiled for long records where numba is installed); otherwise scipy per segment."""
+    segments of fewer than 8 samples are copied unfiltered. With even padding: a first-order
+    filter (the evaluation filter) in numpy scans over all segments at once
+    (``_filtfilt_first_order``, scipy's ``sosfiltfilt`` to ~1e-15 relative), higher orders in
+    one pass of ``kernels.filtfilt_segments`` (bit-identical to ``sosfiltfilt``; compiled for
+    long records where numba is installed); otherwise scipy per segment."""
     from . import kernels
 
     x = np.asarray(x, float)
@@ -202,6 +256,8 @@ def lowpass_segments(x, bounds, fs_hz: float, cutoff_hz: float, order: int = 2, 
     starts, ends = np.ascontiguousarray(b[:-1]), np.ascontiguousarray(b[1:])
     base = max(3 * (2 * len(sos) + 1), int(3 * fs_hz / (2 * math.pi * cutoff_hz)))
     edges = np.maximum(np.minimum(base, ends - starts - 1), 0)
+    if sos.shape[0] == 1 and sos[0, 2] == 0.0 and sos[0, 5] == 0.0 and sos[0, 3] == 1.0:
+        return _filtfilt_first_order(sos, zi, x, starts, ends, edges)
     n_buf = int(np.max(ends - starts + 2 * edges))
     jit = kernels.jit_for(kernels.filtfilt_segments, x.size)
     if jit is not None:

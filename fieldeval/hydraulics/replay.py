@@ -83,13 +83,13 @@ def valve_events(valves: pd.DataFrame | None) -> list[dict]:
     v = valves.sort_values("t_ns", kind="stable")
     st = v[cols].to_numpy(bool)
     t = v["t_ns"].to_numpy(np.int64)
-    out = []
-    for j in range(1, len(v)):
-        if np.any(st[j] != st[j - 1]):
-            out.append({"t_ns": int(t[j]), "n_open_before": int(st[j - 1].sum()), "n_open_after": int(st[j].sum()),
-                        "opened": [int(i) for i in np.flatnonzero(st[j] & ~st[j - 1])],
-                        "closed": [int(i) for i in np.flatnonzero(~st[j] & st[j - 1])]})
-    return out
+    before, after = st[:-1], st[1:]
+    rows = np.flatnonzero(np.any(before != after, axis=1))
+    n_before, n_after = before.sum(axis=1)[rows].tolist(), after.sum(axis=1)[rows].tolist()
+    opened, closed = (after & ~before)[rows].tolist(), (~after & before)[rows].tolist()
+    return [{"t_ns": tj, "n_open_before": nb, "n_open_after": na,
+             "opened": [i for i, o in enumerate(op) if o], "closed": [i for i, c in enumerate(cl) if c]}
+            for tj, nb, na, op, cl in zip(t[1:][rows].tolist(), n_before, n_after, opened, closed)]
 
 
 def _segment_filter(p: np.ndarray, bounds: list[int], fs: float, cutoff_hz: float, order: int) -> np.ndarray:
@@ -134,21 +134,7 @@ def evaluate_pressure(pressure: pd.DataFrame, valves: pd.DataFrame | None, p_ref
                           hold_s=settling_hold_s)
         overall.update({"rise_time_s": sm["rise_time_s"], "settling_time_s": sm["settling_time_s"],
                         "overshoot_pct": sm["overshoot_pct"], "startup": True})
-    ev_out = []
-    for k, ev in enumerate(events):
-        a = int(np.searchsorted(grid, ev["t_ns"], side="left"))
-        b = int(np.searchsorted(grid, events[k + 1]["t_ns"], side="left")) if k + 1 < len(events) else grid.size
-        if b - a < 2:
-            continue
-        ts = t_s[a:b] - t_s[a]
-        dev = pf[a:b] - p_ref_pa
-        j = int(np.argmax(np.abs(dev)))
-        row = dict(ev)
-        row.update(error_indices(ts, e_psi[a:b]))
-        row.update({"duration_s": float(ts[-1]), "peak_deviation_psi": float(dev[j] / PA_PER_PSI),
-                    "peak_deviation_pct": float(100 * dev[j] / p_ref_pa), "peak_time_s": float(ts[j]),
-                    "recovery_time_s": settle_time(ts, dev, settling_band * p_ref_pa, settling_hold_s)})
-        ev_out.append(row)
+    ev_out = _event_rows(events, grid, t_s, pf, e_psi, p_ref_pa, settling_band, settling_hold_s)
     return {
         "p_ref_pa": float(p_ref_pa), "p_ref_psi": float(p_ref_pa / PA_PER_PSI),
         "units": {"error": "psi", "time": "s"},
@@ -159,6 +145,50 @@ def evaluate_pressure(pressure: pd.DataFrame, valves: pd.DataFrame | None, p_ref
         "mean_pressure_psi": float(np.mean(pf) / PA_PER_PSI),
         "overall": overall, "events": ev_out,
     }
+
+
+def _event_rows(events: list[dict], grid: np.ndarray, t_s: np.ndarray, pf: np.ndarray, e_psi: np.ndarray,
+                p_ref_pa: float, settling_band: float, settling_hold_s: float) -> list[dict]:
+    """The per-event part of ``evaluate_pressure``: each event's stretch of the grid up to the
+    next event (events whose stretch has under 2 samples are left out), its ``error_indices``
+    (t from the event), peak deviation and recovery time. The trapezoid sums of all stretches
+    at once (``np.add.reduceat``: summed left to right, where ``error_indices``' ``np.sum`` sums
+    pairwise, so the indices agree with it to ~1e-15 relative, not bit for bit)."""
+    if not events:
+        return []
+    a = np.searchsorted(grid, np.array([ev["t_ns"] for ev in events], np.int64), side="left")
+    b = np.append(a[1:], grid.size)
+    keep = np.flatnonzero(b - a >= 2)
+    if keep.size == 0:
+        return []
+    a, b = a[keep], b[keep]
+    n = b - a
+    first = np.cumsum(n) - n                              # where each stretch starts in the concatenation
+    seg = np.repeat(np.arange(keep.size), n)
+    idx = np.arange(seg.size) - first[seg] + a[seg]       # grid index of each concatenated sample
+    ts = t_s[idx] - t_s[a[seg]]
+    e = e_psi[idx]
+    dev = pf[idx] - p_ref_pa
+    dt = np.diff(ts)
+    pair = np.delete(np.arange(seg.size - 1), first[1:] - 1)   # (j, j + 1) inside one stretch
+    starts = first - np.arange(keep.size)                 # each stretch's first pair among ``pair``
+    sums = {}
+    for name, y in (("ISE", e * e), ("IAE", np.abs(e)), ("ITSE", ts * (e * e)), ("ITAE", ts * np.abs(e))):
+        sums[name] = np.add.reduceat((0.5 * (y[1:] + y[:-1]) * dt)[pair], starts).tolist()
+    absdev = np.abs(dev)
+    peak_abs = np.maximum.reduceat(absdev, first)
+    j = np.minimum.reduceat(np.where(absdev == peak_abs[seg], np.arange(seg.size), seg.size), first)
+    ends = first + n
+    out = []
+    for r, k in enumerate(keep.tolist()):
+        lo, hi, jj = int(first[r]), int(ends[r]), int(j[r])
+        row = dict(events[k])
+        row.update({name: float(v[r]) for name, v in sums.items()})
+        row.update({"duration_s": float(ts[hi - 1]), "peak_deviation_psi": float(dev[jj] / PA_PER_PSI),
+                    "peak_deviation_pct": float(100 * dev[jj] / p_ref_pa), "peak_time_s": float(ts[jj]),
+                    "recovery_time_s": settle_time(ts[lo:hi], dev[lo:hi], settling_band * p_ref_pa, settling_hold_s)})
+        out.append(row)
+    return out
 
 
 def resimulate(valves: pd.DataFrame, controller: str, p_ref_pa: float, params: BoomParams | None = None,

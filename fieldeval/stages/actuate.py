@@ -63,9 +63,12 @@ def flow_series(events: pd.DataFrame, n_nozzles: int, pressure: pd.DataFrame | N
     else:
         pres = np.full(len(t), p.nominal_pressure_pa)
     q = orifice_flow_lpm(pres, p.nozzle_flow_lpm, p.nominal_pressure_pa)
-    n_open = np.zeros(len(t))
-    for on, off in zip(events["t_on_ns"], events["t_off_ns"]):
-        n_open += (t >= on) & (t < off)
+    # open events at each t: those begun (on <= t) less those ended (off <= t), by binary
+    # search over the sorted edges instead of one pass over the grid per event (an event with
+    # off <= on is never open)
+    on, off = events["t_on_ns"].to_numpy(np.int64), events["t_off_ns"].to_numpy(np.int64)
+    on, off = np.sort(on[on < off]), np.sort(off[on < off])
+    n_open = (np.searchsorted(on, t, "right") - np.searchsorted(off, t, "right")).astype(float)
     return pd.DataFrame({"t_ns": t, "pressure_pa": pres, "n_open": n_open.astype(np.int64),
                          "target_lpm": n_open * q, "broadcast_lpm": n_nozzles * q})
 
@@ -73,11 +76,14 @@ def flow_series(events: pd.DataFrame, n_nozzles: int, pressure: pd.DataFrame | N
 def event_volume_l(events: pd.DataFrame, pressure: pd.DataFrame | None, p: Actuate) -> np.ndarray:
     """Volume of each event (l): the orifice flow integrated over its open interval (1 ms steps)."""
     out = np.zeros(len(events))
+    has_p = pressure is not None and len(pressure) > 0
+    if has_p:   # converted once, not once per event (that was quadratic in the log's length)
+        p_t, p_pa = pressure["t_ns"].to_numpy(float), pressure["pressure_pa"].to_numpy(float)
     for k, (on, off) in enumerate(zip(events["t_on_ns"], events["t_off_ns"])):
         grid_points(on, off, 1_000_000, "actuate event volume")
         t = np.linspace(on, off, max(2, int((off - on) / 1e6) + 1))
-        if pressure is not None and len(pressure):
-            pres = np.interp(t, pressure["t_ns"].to_numpy(float), pressure["pressure_pa"].to_numpy(float))
+        if has_p:
+            pres = np.interp(t, p_t, p_pa)
         else:
             pres = np.full(len(t), p.nominal_pressure_pa)
         q_l_per_s = orifice_flow_lpm(pres, p.nozzle_flow_lpm, p.nominal_pressure_pa) / 60.0

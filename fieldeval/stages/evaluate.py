@@ -59,17 +59,7 @@ def detection_quality(detect: dict, read: dict, iou: float) -> dict:
 def stains_check(recorded_bands: pd.DataFrame, stains: pd.DataFrame) -> dict:
     """How far the footprint model puts the recorded commands' bands from the simulator's
     true stains (mm): a check of the footprint physics on logs that carry stains."""
-    diffs = []
-    for nozzle, g in stains.groupby("nozzle"):
-        b = recorded_bands[recorded_bands["nozzle"] == nozzle]
-        for y0, y1 in zip(g["y_start_m"], g["y_end_m"]):
-            if len(b) == 0:
-                continue
-            overlap = np.minimum(b["y_end_m"], y1) - np.maximum(b["y_start_m"], y0)
-            k = int(np.argmax(overlap.to_numpy()))
-            if overlap.iloc[k] > 0:
-                diffs += [b["y_start_m"].iloc[k] - y0, b["y_end_m"].iloc[k] - y1]
-    d = np.abs(np.array(diffs)) * 1000.0
+    d = np.abs(deviation.stain_edge_errors_m(recorded_bands, stains)) * 1000.0
     return {"n_stains": int(len(stains)), "n_edges_compared": int(len(d)),
             "mean_abs_edge_error_mm": float(d.mean()) if len(d) else None,
             "max_abs_edge_error_mm": float(d.max()) if len(d) else None}

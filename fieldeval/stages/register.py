@@ -40,18 +40,23 @@ def associate(gd: pd.DataFrame, match_distance_m: float, min_overlap: float = 0.
     area = np.maximum((box[:, 1] - box[:, 0]) * (box[:, 3] - box[:, 2]), 1e-12)
     centre = np.column_stack([(box[:, 0] + box[:, 1]) / 2, (box[:, 2] + box[:, 3]) / 2])
     track = np.full(len(gd), -1, dtype=np.int64)
-    last: list[int] = []  # detection index of each track's latest observation
+    last = np.empty(len(gd), np.int64)  # detection index of each track's latest observation
+    n_tracks = 0
+    s_lo, s_hi = np.minimum(box[:, 2], box[:, 3]), np.maximum(box[:, 2], box[:, 3])
+    reach = max(float(match_distance_m), 0.0) + 1e-6   # + 1 um: rounding of the centre distance
     for _, idx in gd.groupby("frame_index", sort=True).indices.items():
         idx = np.sort(idx)
-        if last:
-            lb = np.array(last)
+        if n_tracks:
+            cand = _candidates(last[:n_tracks], idx, s_lo, s_hi, reach, min_overlap)
+            lb = last[cand]
             ix = np.clip(np.minimum(box[idx, None, 1], box[None, lb, 1]) - np.maximum(box[idx, None, 0], box[None, lb, 0]), 0, None)
             iy = np.clip(np.minimum(box[idx, None, 3], box[None, lb, 3]) - np.maximum(box[idx, None, 2], box[None, lb, 2]), 0, None)
             overlap = ix * iy / np.minimum(area[idx, None], area[None, lb])
             dist = np.hypot(centre[idx, None, 0] - centre[None, lb, 0], centre[idx, None, 1] - centre[None, lb, 1])
             near = np.where(dist < match_distance_m, 1.0 - dist / match_distance_m, 0.0)
             score = np.where(overlap >= min_overlap, 1.0 + overlap, near)
-            pairs = sorted(((-score[i, j], i, j) for i, j in zip(*np.nonzero(score > 0))))
+            i_s, j_s = np.nonzero(score > 0)
+            pairs = sorted(zip((-score[i_s, j_s]).tolist(), i_s.tolist(), cand[j_s].tolist()))
             used_det, used_track = set(), set()
             for _, i, j in pairs:
                 if i in used_det or j in used_track:
@@ -62,9 +67,26 @@ def associate(gd: pd.DataFrame, match_distance_m: float, min_overlap: float = 0.
                 last[j] = idx[i]
         for k in idx:
             if track[k] < 0:
-                track[k] = len(last)
-                last.append(k)
+                track[k] = n_tracks
+                last[n_tracks] = k
+                n_tracks += 1
     return track
+
+
+def _candidates(last: np.ndarray, idx: np.ndarray, s_lo: np.ndarray, s_hi: np.ndarray, reach_m: float,
+                min_overlap: float) -> np.ndarray:
+    """The tracks (ascending) that a detection of this frame could join: those whose last box
+    reaches along track within ``reach_m`` of the frame's detections. A box that overlaps a
+    detection's, or a centre nearer than the match distance, lies there; the others score 0,
+    so leaving them out changes no match, and the work per frame no longer grows with the
+    number of plants seen so far. Every track where ``min_overlap`` <= 0 (any box scores)."""
+    if not min_overlap > 0:
+        return np.arange(last.size)
+    lo, hi = s_lo[idx], s_hi[idx]
+    fin = np.isfinite(lo) & np.isfinite(hi)
+    if not fin.any():
+        return np.zeros(0, np.int64)
+    return np.flatnonzero((s_hi[last] >= lo[fin].min() - reach_m) & (s_lo[last] <= hi[fin].max() + reach_m))
 
 
 _RECORD_COLUMNS = ("frame_index", "truncated", "y_max_px", "stamp_ns", "speed_m_s", "x_min_m", "x_max_m",
