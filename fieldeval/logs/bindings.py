@@ -127,35 +127,9 @@ class MsgDefs:
 
 
 def topic_msgdefs(log: Log, topic: str) -> MsgDefs:
-    """The definition of ``topic``'s type as the log carries it: the MCAP channel's schema
-    (ros2msg or ros2idl text) or the bag's connection record (rosbags' reader registers it);
-    a type the log does not define comes from rosbags' standard ROS 2 / ROS 1 types."""
-    from rosbags.typesys import get_types_from_idl, get_types_from_msg
-
-    from .msgdefs import typestore
-
-    root = log.topics()[topic].msgtype.split(" | ")[0]
-    index = getattr(log, "_index", None)
-    if index is not None:                         # MCAP
-        fields = dict(typestore(2).fielddefs)
-        schema = index.schemas.get(index.channels[log._topic_channels[topic][0]].schema_id)
-        if schema is not None and schema.data:
-            try:
-                text = bytes(schema.data).decode("utf-8")
-                if schema.encoding == "ros2msg":
-                    fields.update(get_types_from_msg(text, normalize_msgtype(schema.name)))
-                elif schema.encoding == "ros2idl":
-                    fields.update(get_types_from_idl(text))
-            except Exception as exc:
-                raise FieldevalError(f"log {log.path}: schema {schema.name} of topic {topic} does not parse: "
-                                     f"{str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__}"
-                                     ) from None
-    else:                                          # bags: the reader's typestore holds their definitions
-        fields = dict(typestore(1 if log.format == "ros1-bag" else 2).fielddefs)
-        reader = getattr(log, "_reader", None)
-        if reader is not None:
-            fields.update(reader.typestore.fielddefs)
-    return MsgDefs(root, fields)
+    """The definition of ``topic``'s type as the log carries it (:meth:`Log.field_definitions`:
+    the MCAP channel's schema or the bag's connection record, over rosbags' standard types)."""
+    return MsgDefs(log.topics()[topic].msgtype.split(" | ")[0], log.field_definitions(topic))
 
 
 def _describe(node: tuple) -> str:
