@@ -148,7 +148,7 @@ def run_log(log_path: str | Path, out_dir: str | Path, *, pipeline: str | None =
     manifest = {
         "fieldeval_version": __version__,
         "command": " ".join(Path(a).name if i == 0 else a for i, a in enumerate(sys.argv)),
-        "log": {"path": str(log_path), "sha256": log_sha, "format": log_format},
+        "log": {"path": str(Path(log_path).resolve()), "sha256": log_sha, "format": log_format},
         "pipeline": {"path": str(pipe_path), "sha256": pipeline_meta["sha256"], "resolved": cfg.to_dict(),
                      **({"overrides": dict(cfg.overrides)} if cfg.overrides else {})},
         "stage_keys": result.keys,

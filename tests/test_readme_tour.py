@@ -126,6 +126,10 @@ def test_readme_tour_runs_as_written(tmp_path):
             skipped.append(command)          # test_readme_tour_real_photo_commands runs these
             continue
         run_line(command, clone)
+        if command.startswith("fieldeval run sample_logs/zhou2021_E3.mcap") and "--html" in command:
+            page = (clone / "out" / "zhou2021_E3" / "report.html").read_text()   # "the first card explains the 227 mm plant"
+            first = page[page.index('class="card"'):][:4000] if 'class="card"' in page else ""
+            assert "d_l = 227.4 mm" in first and "false detections" in first, first[:600]
         if command.startswith("fieldeval run sample_logs/*.mcap"):   # "E3 now comes from its stage cache"
             e3 = metrics(clone / "out" / "zhou2021_E3" / "metrics.json")
             assert all(e3["performance"]["stages_from_cache"].values()), "E3's second replay missed its cache"

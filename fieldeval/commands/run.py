@@ -38,6 +38,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         (run_id,) = record_runs([run], registry)
         print(f"fieldeval run: registry {registry} (run {run_id})", file=sys.stderr)
         print(summary_line(logs[0].name, run.metrics))
+        _write_html(args, outs[0])
         if args.rerun:
             from ..report.rerun_export import export_rerun
 
@@ -53,6 +54,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         else:
             print(summary_line(log.name, res.metrics))
             print(f"  -> {res.out_dir}/metrics.json, {res.pipeline_line()}", file=sys.stderr)
+            _write_html(args, Path(res.out_dir))
 
     results = run_logs(logs, Path(args.out), pipeline=args.pipeline, cache_dir=args.cache, jobs=args.jobs,
                        on_done=done, salvage=args.salvage, scheduler=args.scheduler)
@@ -96,6 +98,22 @@ def _check_pipeline_arg(pipeline: str | None) -> None:
 
     if pipeline and os.path.lexists(pipeline):
         require_regular_file(pipeline, "pipeline file")
+
+
+def _write_html(args: argparse.Namespace, out_dir: Path) -> None:
+    """``OUT/report.html`` with the evidence cards (issue 24) with ``--html``; a failure to
+    write it is one line, not a failed run (metrics.json is complete)."""
+    if not getattr(args, "html", False):
+        return
+    from ..runs.html_report import LAST_TIMINGS, write_run_html
+
+    try:
+        page = write_run_html(out_dir, summary=summary_line)
+    except (FieldevalError, OSError) as exc:   # OSError: another run replaced OUT meanwhile
+        print(f"fieldeval run: {out_dir}/report.html not written: {exc}", file=sys.stderr)
+        return
+    print(f"fieldeval run: {page} ({LAST_TIMINGS.get('cards', 0)} evidence cards, "
+          f"{LAST_TIMINGS.get('total_s', 0.0):.2f} s)", file=sys.stderr)
 
 
 def summary_line(name: str, m: dict) -> str:
@@ -176,6 +194,9 @@ def add_subcommands(sub) -> None:
                         "`fieldeval runs list`, docs/compare.md)")
     p.add_argument("--rerun", metavar="FILE.rrd",
                    help="also write a Rerun recording of the replay (one log only; open with `rerun FILE.rrd`)")
+    p.add_argument("--html", action=argparse.BooleanOptionalAction, default=False,
+                   help="write OUT/report.html: the summary, data quality, tables, figures and evidence cards of the "
+                        "run, about 1-2 s more (default: %(default)s; `fieldeval report RUN --out DIR` writes it later)")
     p.add_argument("--salvage", action="store_true",
                    help="evaluate a damaged MCAP log anyway: only the chunks that pass their checks are "
                         "read, and metrics.json records what was lost (without it a damaged log stops "

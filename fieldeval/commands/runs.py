@@ -94,6 +94,14 @@ def cmd_compare(args: argparse.Namespace) -> int:
                   f"[{r['ci95_lo']:.4g}, {r['ci95_hi']:.4g}]" if r["ci95_lo"] is not None else "") for r in rows])
     for _, line in results:
         print(f"gate {line}")
+    if args.html:
+        from ..runs.html_report import write_compare_html
+        from .run import summary_line
+
+        page = write_compare_html(args.html, (a.label, a.run_dir, a.metrics), (b.label, b.run_dir, b.metrics), rows,
+                                  summary=summary_line)
+        print(f"fieldeval compare: {page} (the plants whose deviation changed most, A's and B's cards side by side)",
+              file=sys.stderr)
     tripped = sum(t for t, _ in results)
     if tripped:
         print(f"fieldeval compare: {tripped} of {len(results)} gates tripped", file=sys.stderr)
@@ -121,10 +129,13 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 def cmd_report(args: argparse.Namespace) -> int:
     from ..runs.report import write_report
+    from .run import summary_line
 
-    written = write_report(args.runs, args.out, group_by=args.group_by, registry=args.registry)
+    written = write_report(args.runs, args.out, group_by=args.group_by, registry=args.registry,
+                           html=not args.no_html, summary=summary_line)
     print(f"fieldeval report: wrote {len(written)} files to {args.out} "
-          f"({sum(p.suffix == '.png' for p in written)} figures; tables as .md, .tex, .csv and tables.json)")
+          f"({sum(p.suffix == '.png' for p in written)} figures; tables as .md, .tex, .csv and tables.json"
+          + ("" if args.no_html else "; report.html with the evidence cards") + ")")
     return 0
 
 
@@ -176,6 +187,8 @@ def _add_compare(sub, reg_help: str) -> None:
                    help="gate: METRIC OP +-T on B - A (e.g. 'correct_spray.rate<-0.01'), or B:METRIC OP T on "
                         "B's value; repeatable")
     p.add_argument("--metrics", nargs="+", metavar="PATTERN", help="print only metrics matching these globs")
+    p.add_argument("--html", metavar="FILE", help="also write FILE: the plants whose deviation changed most, with A's "
+                                                  "and B's evidence cards side by side (both runs of one log)")
     p.add_argument("--registry", metavar="FILE", default=DEFAULT_REGISTRY, help=reg_help + "; used for run ids")
     p.add_argument("--bootstrap-samples", type=int, default=BOOTSTRAP_SAMPLES, metavar="N",
                    help="bootstrap resamples (default: %(default)s)")
@@ -222,5 +235,6 @@ def _add_report(sub, reg_help: str) -> None:
     p.add_argument("runs", nargs="+", metavar="RUN", help="run folder or registry run id")
     p.add_argument("--out", required=True, metavar="DIR", help="report folder")
     p.add_argument("--group-by", metavar="LABEL", help="a metrics.json key (dotted, e.g. log.file): one row per value")
+    p.add_argument("--no-html", action="store_true", help="do not write DIR/report.html (the page with the evidence cards)")
     p.add_argument("--registry", metavar="FILE", default=DEFAULT_REGISTRY, help=reg_help + "; used for run ids")
     p.set_defaults(func=cmd_report)

@@ -7,6 +7,7 @@ from functools import cache
 
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
+from ..errors import FieldevalError
 from ..resources import schemas_dir
 
 #: Custom message types: ROS type name -> .msg file, relative to the schemas/ folder.
@@ -26,6 +27,28 @@ def typestore(ros_version: int = 2):
         types.update(get_types_from_msg(custom_msg_text(name), name))
     store.register(types)
     return store
+
+
+def schema_field_definitions(schema, where: str) -> dict:
+    """rosbags' field definitions of an MCAP schema (ros2msg or ros2idl text) and every type it
+    uses, over the standard ROS 2 ones; FieldevalError naming ``where`` when it does not parse."""
+    from rosbags.typesys import get_types_from_idl, get_types_from_msg
+
+    from .reader import normalize_msgtype
+
+    fields = dict(typestore(2).fielddefs)
+    if schema is None or not schema.data:
+        return fields
+    try:
+        text = bytes(schema.data).decode("utf-8")
+        if schema.encoding == "ros2msg":
+            fields.update(get_types_from_msg(text, normalize_msgtype(schema.name)))
+        elif schema.encoding == "ros2idl":
+            fields.update(get_types_from_idl(text))
+    except Exception as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise FieldevalError(f"{where}: schema {schema.name} does not parse: {first}") from None
+    return fields
 
 
 @cache

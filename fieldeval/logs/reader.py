@@ -96,10 +96,8 @@ class Log:
         raise NotImplementedError
 
     def field_definitions(self, topic: str) -> dict[str, Any]:
-        """rosbags' field definitions (``{type: (consts, [(field, (Nodetype, desc))])}``) of
-        ``topic``'s type and every type it uses, as the log itself defines them (MCAP schema,
-        bag connection record), over the standard ROS types; FieldevalError when the log's
-        definition does not parse."""
+        """rosbags' field definitions of ``topic``'s type and the types it uses, as the log defines
+        them (MCAP schema, bag connection record) over the standard ROS types."""
         raise NotImplementedError
 
     def messages(self, topics: Iterable[str] | None = None, start_ns: int | None = None,
@@ -270,24 +268,10 @@ class McapLog(Log):
             raise self._decode_error(topic, log_time_ns, exc) from None
 
     def field_definitions(self, topic: str) -> dict[str, Any]:
-        from rosbags.typesys import get_types_from_idl, get_types_from_msg
+        from .msgdefs import schema_field_definitions
 
-        from .msgdefs import typestore
-
-        fields = dict(typestore(2).fielddefs)
         schema = self._index.schemas.get(self._index.channels[self._topic_channels[topic][0]].schema_id)
-        if schema is None or not schema.data:
-            return fields
-        try:
-            text = bytes(schema.data).decode("utf-8")
-            if schema.encoding == "ros2msg":
-                fields.update(get_types_from_msg(text, normalize_msgtype(schema.name)))
-            elif schema.encoding == "ros2idl":
-                fields.update(get_types_from_idl(text))
-        except Exception as exc:
-            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise FieldevalError(f"log {self.path}: schema {schema.name} of topic {topic} does not parse: {first}") from None
-        return fields
+        return schema_field_definitions(schema, f"log {self.path}: topic {topic}")
 
     def _decoder_for(self, topic: str):
         from mcap_ros2.decoder import DecoderFactory
@@ -431,10 +415,8 @@ class RosbagsLog(Log):
     def field_definitions(self, topic: str) -> dict[str, Any]:
         from .msgdefs import typestore
 
-        fields = dict(typestore(1 if self.format == "ros1-bag" else 2).fielddefs)
-        if self._reader is not None:                   # the reader's typestore holds the bag's own definitions
-            fields.update(self._reader.typestore.fielddefs)
-        return fields
+        own = self._reader.typestore.fielddefs if self._reader is not None else {}   # the bag's own definitions
+        return {**typestore(1 if self.format == "ros1-bag" else 2).fielddefs, **own}
 
     def close(self):
         if self._reader is not None:

@@ -126,14 +126,17 @@ def _captions(groups: Mapping[str, list[Run]], group_by: str | None) -> tuple[st
 
 
 def write_report(specs: Sequence[str], out: str | Path, *, group_by: str | None = None,
-                 registry: str | Path | None = None) -> list[Path]:
-    """Tables and figures over the runs ``specs`` (folders or registry ids) into ``out``."""
+                 registry: str | Path | None = None, html: bool = True, summary=None) -> list[Path]:
+    """Tables and figures over the runs ``specs`` (folders or registry ids) into ``out``, and
+    (``html``) ``out/report.html`` with every run's evidence cards (:mod:`.html_report`;
+    ``summary(label, metrics)`` gives each run's summary line)."""
     from ..report.tables import TABLE1_COLUMNS, run_summary_rows, write_table, write_tables_json, zhou_table1_rows
 
     if not specs:
         raise FieldevalError("fieldeval report needs at least one RUN (a run folder or a registry id)")
     out = Path(out)
-    groups = group_runs([load_run(s, registry) for s in specs], group_by)
+    runs = [load_run(s, registry) for s in specs]
+    groups = group_runs(runs, group_by)
     metrics = {label: pooled_metrics(g) for label, g in groups.items()}
     tables = {"table1": zhou_table1_rows(metrics, "pooled"), "table1_d_u": zhou_table1_rows(metrics, "d_u"),
               "table1_d_l": zhou_table1_rows(metrics, "d_l"), "summary": run_summary_rows(metrics)}
@@ -146,7 +149,19 @@ def write_report(specs: Sequence[str], out: str | Path, *, group_by: str | None 
                                                              "table1_d_l": " d_l (trailing edge)."}[name]
         written += write_table(rows, cols, out, name, caption=cap).values()
     written.append(write_tables_json(tables, out / "tables.json"))
-    written += write_figures({label: _deviations(g) for label, g in groups.items()}, out, group_by)
+    figures = write_figures({label: _deviations(g) for label, g in groups.items()}, out, group_by)
+    written += figures
+    if html:
+        from .html_report import write_html
+
+        names = {"table1": "Table 1 (Zhou et al. 2021), d_u and d_l pooled", "table1_d_u": "Table 1, d_u",
+                 "table1_d_l": "Table 1, d_l", "summary": "Run summary"}
+        page_tables = {names[k]: (rows, SUMMARY_COLUMNS if k == "summary" else TABLE1_COLUMNS,
+                                  cap_summary if k == "summary" else cap1) for k, rows in tables.items()}
+        labels = [lab for lab, g in groups.items() for _ in g] if not group_by else [r.run_dir.name for r in runs]
+        written.append(write_html(out, [(lab, r.run_dir, r.metrics) for lab, r in zip(labels, runs)], page_tables,
+                                  [(p.name, p.stem.replace("_", " ")) for p in figures], summary=summary,
+                                  title="fieldeval report"))
     return written
 
 
