@@ -22,9 +22,10 @@ demo: setup
 
 # The suite on two worker processes (pytest-xdist; a test file stays on one worker, so its
 # module fixtures are made once), then the checks against committed files once more as
-# another CPU would compute them (check-portable).
+# another CPU would compute them (check-portable). tests/test_reports.py runs there only:
+# on this CPU the README tour makes reports/ anew and compares it with the committed files.
 test:
-	$(BIN)/python -m pytest -q -n 2 --dist loadfile
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile --ignore=tests/test_reports.py
 	$(MAKE) --no-print-directory check-portable
 
 # What compares results with committed files (reports/, sample_logs/), run as on an older CPU:

@@ -421,8 +421,11 @@ def test_damaged_cache_entry_is_recomputed(case, replays, tmp_path):
 
 
 def _files(out: Path) -> set[str]:
+    """A run's files in OUT, less what carries over between runs: the stage cache, and the
+    registry (``runs.duckdb``, and the ``runs.duckdb.wal`` journal a run killed while writing
+    its row leaves, which DuckDB replays when the registry is next opened)."""
     return {str(p.relative_to(out)) for p in out.rglob("*")
-            if p.is_file() and ".fieldeval-cache" not in p.relative_to(out).parts}
+            if p.is_file() and ".fieldeval-cache" not in p.relative_to(out).parts and not p.name.startswith("runs.duckdb")}
 
 
 def test_reused_out_holds_only_the_new_run(replays, tmp_path):

@@ -6,9 +6,10 @@ same on any CPU; they are compared as text whose numbers may differ by one unit 
 last decimal (a figure on a rounding edge: tests/numeric.py), except the detector frames/s
 of table5_fps (wall clock). Figures are regenerated too and must exist, but are not
 compared (they are drawn from the same tables, and their pixels depend on the font stack).
-Regenerate with ``fieldeval tables``. CI runs this file a second time as another CPU would
+Regenerate with ``fieldeval tables``. ``make test`` runs this file as another CPU would
 compute (``make check-portable``: oneDNN limited to SSE4.1, numpy's optional CPU features
-off, numba off).
+off, numba off); on this CPU, tests/test_readme_tour.py makes reports/ anew with the tour's
+``fieldeval tables --runs out`` and compares it in the same way.
 """
 
 from __future__ import annotations
