@@ -174,13 +174,19 @@ def svg_lanes(lanes: Sequence[tuple[str, Sequence[tuple[float, float, str, str]]
         for a, b, colour, tip in items:
             parts.append(f'<rect x="{px(a):.1f}" y="{y + 2}" width="{max(1.0, px(b) - px(a)):.1f}" height="{LANE_H - 6}" '
                          f'fill="{colour}" fill-opacity="0.75"><title>{_e(tip)}</title></rect>')
-    y_axis = 4 + len(lanes) * LANE_H
-    for x, colour, tip in marks:
-        parts.append(f'<line x1="{px(x):.1f}" x2="{px(x):.1f}" y1="2" y2="{y_axis}" stroke="{colour}" stroke-dasharray="3,2">'
-                     f'<title>{_e(tip)}</title></line>')
+    parts.append(_marks_and_axis(marks, px, lo, hi, 4 + len(lanes) * LANE_H, axis, tick_lines=True))
+    return "".join(parts)
+
+
+def _marks_and_axis(marks: Sequence[tuple[float, str, str]], px, lo: float, hi: float, y_axis: float, axis: str,
+                    tick_lines: bool) -> str:
+    """The dashed vertical marks (with their tooltips), the ticks of [lo, hi] and the axis label, closing the svg."""
+    parts = [f'<line x1="{px(x):.1f}" x2="{px(x):.1f}" y1="2" y2="{y_axis}" stroke="{colour}" stroke-dasharray="3,2">'
+             f'<title>{_e(tip)}</title></line>' for x, colour, tip in marks]
     for tk in _ticks(lo, hi):
-        parts.append(f'<line x1="{px(tk):.1f}" x2="{px(tk):.1f}" y1="{y_axis}" y2="{y_axis + 4}" stroke="#333"/>'
-                     f'<text x="{px(tk):.1f}" y="{y_axis + 14}" text-anchor="middle">{tk:g}</text>')
+        if tick_lines:
+            parts.append(f'<line x1="{px(tk):.1f}" x2="{px(tk):.1f}" y1="{y_axis}" y2="{y_axis + 4}" stroke="#333"/>')
+        parts.append(f'<text x="{px(tk):.1f}" y="{y_axis + 14}" text-anchor="middle">{tk:g}</text>')
     parts.append(f'<text x="{SVG_PAD_L - 6}" y="{y_axis + 14}" text-anchor="end">{_e(axis)}</text></svg>')
     return "".join(parts)
 
@@ -209,13 +215,7 @@ def svg_series(series: Sequence[tuple[str, np.ndarray, np.ndarray, str]], lo: fl
         pts = " ".join(f"{a:.1f},{b:.1f}" for a, b in zip(px(x[k]), py))
         parts.append(f'<text x="{SVG_PAD_L - 6}" y="{top + 26}" text-anchor="end" fill="#666">{y0:.3g} to {y1:.3g}</text>'
                      f'<polyline points="{pts}" fill="none" stroke="{colour}" stroke-width="1.2"/>')
-    y_axis = 4 + len(series) * height
-    for x, colour, tip in marks:
-        parts.append(f'<line x1="{px(x):.1f}" x2="{px(x):.1f}" y1="2" y2="{y_axis}" stroke="{colour}" stroke-dasharray="3,2">'
-                     f'<title>{_e(tip)}</title></line>')
-    for tk in _ticks(lo, hi):
-        parts.append(f'<text x="{px(tk):.1f}" y="{y_axis + 14}" text-anchor="middle">{tk:g}</text>')
-    parts.append(f'<text x="{SVG_PAD_L - 6}" y="{y_axis + 14}" text-anchor="end">{_e(axis)}</text></svg>')
+    parts.append(_marks_and_axis(marks, px, lo, hi, 4 + len(series) * height, axis, tick_lines=False))
     return "".join(parts)
 
 
