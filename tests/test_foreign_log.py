@@ -119,3 +119,40 @@ def test_the_tables_read_from_the_foreign_log_are_the_written_values(runs):
     plants = table(foreign, "read.gt_plants")
     pd.testing.assert_frame_equal(plants, f.plants)             # rows from the nearest nozzle = the simulator's rows
     pd.testing.assert_frame_equal(table(foreign, "read.gt_stains"), f.stains)
+
+
+def test_a_foreign_log_cut_in_the_middle_salvages_with_its_bindings(runs, tmp_path):
+    """The edge a field log meets most: recording stopped mid-write. The cut rewrite salvages
+    with the same bindings and survey; plants past the cut are counted as not passed by the
+    boom, and a plant judged in both runs has the same d_u / d_l unless its band or speed
+    window touches the cut (the last second of travel is left out of the comparison)."""
+    f, foreign, _, full, _ = runs
+    cut = tmp_path / "cut.mcap"
+    data = f.path.read_bytes()
+    cut.write_bytes(data[: len(data) * 6 // 10])
+    draft = foreign.parent / "draft.toml"
+    proc = subprocess.run([sys.executable, "-m", "fieldeval.cli", "run", str(cut), "--pipeline", str(draft), "--truth",
+                           str(f.plants_csv), "--truth", str(f.stains_csv), "--out", str(tmp_path / "o"), "-q"],
+                          capture_output=True, text=True, cwd=ROOT)
+    assert proc.returncode == 2 and "rerun with --salvage" in proc.stderr and "Traceback" not in proc.stderr
+    fieldeval("run", str(cut), "--pipeline", str(draft), "--truth", str(f.plants_csv), "--truth", str(f.stains_csv),
+              "--out", str(tmp_path / "o"), "-q", "--salvage")
+    m = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    cov = m["coverage"]
+    assert m["data_quality"]["damage"]["damaged"] is True
+    assert cov["n_targets"] == full["coverage"]["n_targets"]                       # the survey is whole
+    assert 0 < cov["n_evaluated"] < full["coverage"]["n_evaluated"]
+    assert cov["n_targets"] - cov["n_evaluated"] == sum(cov["not_evaluated"].values())
+    odo = pd.read_parquet(tmp_path / "o" / "tables" / "localize.odometry.parquet")
+    s_end = float(odo["s_m"].iloc[-1])
+    assert s_end < float(pd.read_parquet(foreign / "tables" / "localize.odometry.parquet")["s_m"].iloc[-1])
+    a = pd.read_parquet(tmp_path / "o" / "tables" / "evaluate.plant_deviations.parquet").set_index("plant_id")
+    b = pd.read_parquet(foreign / "tables" / "evaluate.plant_deviations.parquet").set_index("plant_id")
+    a = a[a["evaluated"]]
+    assert len(a) == cov["n_evaluated"]
+    plants = pd.read_parquet(tmp_path / "o" / "tables" / "read.gt_plants.parquet").set_index("plant_id")
+    assert (plants.loc[a.index, "y_max_m"] < s_end).all()                       # nothing judged past the travel
+    early = a.index[a["y_end_m"] < s_end - 1.0]
+    assert len(early) >= 5
+    for col in ("d_u_mm", "d_l_mm"):
+        np.testing.assert_allclose(a.loc[early, col].to_numpy(float), b.loc[early, col].to_numpy(float), rtol=0, atol=1e-9)
