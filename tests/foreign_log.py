@@ -340,6 +340,12 @@ def _write_rosbag2(path: Path, events: list[tuple], storage: str) -> Path:
     return path
 
 
+def _camera_events(native, tp: dict[str, str]) -> list[tuple]:
+    """The frames and CameraInfo of ``native`` as they are, on the dialect's topic names ``tp``."""
+    return ([(t, k, 0, tp["frames"], FOREIGN_TYPES["frames"], d) for t, k, d in native.frames]
+            + [(t, k, 0, tp["camera_info"], FOREIGN_TYPES["camera_info"], d) for t, k, d in native.camera_info])
+
+
 def write_ros2_dialect(src: str | Path, out_dir: str | Path, *, pipeline: str | Path = ZHOU, name: str = "ros2_dialect",
                        storage: str = "sqlite3", difference: str = "central") -> ForeignLog:
     """Dialect 2: ``src`` as the ROS 2 bag folder ``out_dir/NAME`` (storage ``sqlite3`` or
@@ -350,8 +356,7 @@ def write_ros2_dialect(src: str | Path, out_dir: str | Path, *, pipeline: str | 
     out_dir.mkdir(parents=True, exist_ok=True)
     native = read_native(src, pipeline)
     n, tp = native.n_nozzles, ROS2_TOPICS
-    events: list[tuple] = [(t, k, 0, tp["frames"], FOREIGN_TYPES["frames"], d) for t, k, d in native.frames]
-    events += [(t, k, 0, tp["camera_info"], FOREIGN_TYPES["camera_info"], d) for t, k, d in native.camera_info]
+    events = _camera_events(native, tp)
     bars = [float(np.float32(pa / PA_PER_BAR)) for *_, pa in native.pressure]
     events += [(s, k, 0, tp["pressure"], "std_msgs/msg/Float32", {"data": b})
                for (_, k, s, _), b in zip(native.pressure, bars)]
@@ -408,8 +413,7 @@ def write_ros1_dialect(src: str | Path, out_dir: str | Path, *, pipeline: str | 
     out_dir.mkdir(parents=True, exist_ok=True)
     native = read_native(src, pipeline)
     n, tp = native.n_nozzles, ROS1_TOPICS
-    events: list[tuple] = [(t, k, 0, tp["frames"], FOREIGN_TYPES["frames"], d) for t, k, d in native.frames]
-    events += [(t, k, 0, tp["camera_info"], FOREIGN_TYPES["camera_info"], d) for t, k, d in native.camera_info]
+    events = _camera_events(native, tp)
     kpa = [float(np.float32(pa / PA_PER_KPA)) for *_, pa in native.pressure]
     events += [(t, k, 0, tp["pressure"], BOOM_PRESSURE, {"header": header(s, "boom"), "kpa": p})
                for (t, k, s, _), p in zip(native.pressure, kpa)]
