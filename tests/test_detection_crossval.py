@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import cv2
@@ -11,6 +12,7 @@ from test_detection_model import SMALL, synthetic
 
 from fieldeval.commands.detection import augment_settings
 from fieldeval.detection.augment import AugmentConfig, augment, tilt, white_balance
+from fieldeval.detection.calibration import apply, fit_platt, flat_operating_point
 from fieldeval.detection.checkpoint import load_checkpoint
 from fieldeval.detection.crossval import NMS_IOUS, operating_point, scene_folds, train_cross_validated
 from fieldeval.detection.data import Sample
@@ -27,17 +29,21 @@ def _one_box(name: str) -> Sample:
 
 def test_operating_point_by_hand():
     """Two images, one plant each. At NMS 0.45 image 0 also keeps a duplicate (score 0.8):
-    thresholds 0.9 / 0.8 / 0.6 give F1 2/3, 1/2, 4/5. At NMS 0.3 the duplicate is gone:
-    F1 1 at 0.6, the best pair."""
+    thresholds 0.9 / 0.8 / 0.6 give F1 2/3, 1/2, 4/5. At NMS 0.3 the duplicate is gone: F1 1
+    from the lowest score down, held over a whole window: the pair chosen, at the flat point
+    of its calibrated scores."""
     s = [_one_box("a"), _one_box("b")]
     tp = [10, 10, 30, 30]
     dup = [40, 40, 60, 60]
     with_dup = [np.array([[*tp, 0.9, 0], [*dup, 0.8, 0]]), np.array([[*tp, 0.6, 0]])]
     clean = [np.array([[*tp, 0.9, 0]]), np.array([[*tp, 0.6, 0]])]
     op = operating_point(s, {0.45: with_dup, 0.3: clean, 0.6: with_dup})
-    assert op == {"confidence": 0.6, "nms_iou": 0.3, "f1": 1.0}
+    assert (op["nms_iou"], op["f1"], op["f1_window_min"]) == (0.3, 1.0, 1.0)
+    cal = fit_platt(np.array([0.9, 0.6]), np.array([True, True]))
+    assert op["calibration"] == cal
+    assert op["confidence"] == flat_operating_point(apply(np.array([0.9, 0.6]), cal), np.ones(2, bool), 2)["confidence"]
     op = operating_point(s, {t: with_dup for t in NMS_IOUS})     # a tie keeps the default NMS IoU
-    assert op == {"confidence": 0.6, "nms_iou": 0.45, "f1": 0.8}
+    assert op["nms_iou"] == 0.45 and op["peak_f1"] == 0.8
 
 
 def test_folds_need_as_many_scenes_as_folds():
@@ -68,7 +74,10 @@ def test_cross_validated_model_carries_the_pooled_operating_point(tmp_path):
     tp, fp, fn = (sum(f[k] for f in cv["per_fold"]) for k in ("tp", "fp", "fn"))
     assert tp + fn == sum(len(s.boxes_px) for s in samples)
     assert (cv["pooled"]["tp"], cv["pooled"]["fp"], cv["pooled"]["fn"]) == (tp, fp, fn)
-    assert cv["pooled"]["f1"] == pytest.approx(2 * tp / max(2 * tp + fp + fn, 1), abs=1e-4)
+    if tp + fp:     # a 2-epoch model may keep nothing at the calibrated point: F1 undefined (NaN), as prf says
+        assert cv["pooled"]["f1"] == pytest.approx(2 * tp / max(2 * tp + fp + fn, 1), abs=1e-4)
+    else:
+        assert np.isnan(cv["pooled"]["f1"])
     # the final model saw every image, validated on none; the file reads back with that point
     tr = header["training"]
     assert tr["train_images"] == 12 and tr["validation_images"] == 0 and tr["val_map50"] is None
@@ -76,9 +85,22 @@ def test_cross_validated_model_carries_the_pooled_operating_point(tmp_path):
     assert cv["final_epochs"] == max(1, int(np.median([f["best_epoch"] for f in cv["per_fold"]])))
     assert tr["epochs_run"] == cv["final_epochs"] and tr["config"]["epochs"] == cfg.epochs
     file_header, _ = load_checkpoint(tmp_path / "m.pt")
-    assert file_header["cross_validation"]["pooled"] == cv["pooled"]
+    assert json.dumps(file_header["cross_validation"]["pooled"], sort_keys=True) == json.dumps(cv["pooled"], sort_keys=True)
     det = GridCnnDetector(tmp_path / "m.pt")
     assert (det.confidence, det.nms_iou) == (op["confidence"], op["nms_iou"])
+    # the file's scores are the calibrated ones; each fold says how far its own best point lies
+    cal = cv["calibration"]
+    assert header["calibration"] == {"kind": "platt", "a": cal["a"], "b": cal["b"]} == det.calibration
+    blob = np.random.default_rng(0).random((1, 3, 64, 64), np.float32)
+    _, calibrated_scores = det.raw(blob)
+    det.calibration = None
+    _, raw_scores = det.raw(blob)
+    assert calibrated_scores == pytest.approx(apply(raw_scores, cal), rel=1e-6)
+    for f in cv["per_fold"]:
+        assert f["confidence_gap"] == pytest.approx(f["best_confidence"] - op["confidence"], abs=1e-4)
+        assert all(np.isnan(f[k]) or 0 <= f[k] <= 1 for k in ("ece_raw", "ece", "ece_cross_fitted"))
+    assert cal["best_confidence_spread"] == pytest.approx(
+        max(f["best_confidence"] for f in cv["per_fold"]) - min(f["best_confidence"] for f in cv["per_fold"]), abs=1e-4)
 
 
 @pytest.mark.parametrize("seed", range(5))

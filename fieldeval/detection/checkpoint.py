@@ -66,5 +66,11 @@ def load_checkpoint(path: str | Path) -> tuple[dict, dict]:
     if int(header.get("version", 0)) > VERSION:
         raise FieldevalError(f"model {p}: format version {header.get('version')} is newer than this fieldeval "
                              f"reads ({VERSION}); update fieldeval")
-    state = {k: (v.float() if v.dtype.is_floating_point else v) for k, v in obj["state_dict"].items()}
+    state = {_current_name(k): (v.float() if v.dtype.is_floating_point else v) for k, v in obj["state_dict"].items()}
     return header, state
+
+
+def _current_name(key: str) -> str:
+    """Tensor names of files written before the backbone was a module of its own
+    (``stages.N...``, the project's backbone) under today's names (``backbone.stages.N...``)."""
+    return f"backbone.{key}" if key.startswith("stages.") else key

@@ -1,15 +1,19 @@
 """Whole-scene cross-validation of the grid detector, and an operating point that transfers.
 
 A confidence picked on one small validation split fits those few scenes; on new fields
-it is off (issue 11: held-out mAP@50 0.82 but F1 0.65). Here every image is predicted by a
-model trained without its scene (:func:`.scenes.group_folds`), the held-out predictions of
-all folds are pooled, and the confidence and NMS IoU are the pair that maximizes the pooled
-F1 (Nasir Eq 12). The model file trained on all images then carries that operating point and
-the figures per fold (header ``cross_validation``).
+it is off (issue 11: held-out mAP@50 0.82 but F1 0.65; issue 23: a confidence at the peak
+of the pooled F1 fell on the steep side of the curve on new scenes). Here every image is
+predicted by a model trained without its scene (:func:`.scenes.group_folds`), the held-out
+predictions of all folds are pooled, the scores are calibrated on them (Platt) and the
+operating point is the calibrated confidence and NMS IoU whose F1 holds best over a window
+of confidences (:mod:`.calibration`). The model file trained on all images then carries
+the calibration, that operating point and the figures per fold (header ``cross_validation``),
+with how far each fold's own best confidence lies from the chosen one.
 """
 
 from __future__ import annotations
 
+import io
 import tempfile
 from dataclasses import replace
 from pathlib import Path
@@ -17,7 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import FieldevalError
+from .calibration import FIT_FLOOR, apply, calibrated, expected_calibration_error, fit_platt, flat_operating_point, labelled
 from .data import Sample
+from .metrics import best_f1_confidence
 from .scenes import group_folds, scene_groups
 from .train import TrainConfig, train
 
@@ -57,7 +63,7 @@ def _held_out(model_path: Path, samples: list[Sample], threads: int) -> dict[flo
 
 def _figures(samples: list[Sample], dets: list[np.ndarray], confidence: float, n_classes: int) -> dict:
     """P, R, F1 at ``confidence``; mAP@50, mAP@50:95 (pycocotools) of all detections."""
-    from .metrics import coco_map, prf_at
+    from .metrics import coco_map, prf_at  # pycocotools: imported when scoring
 
     p = prf_at(samples, dets, confidence, n_classes=n_classes)
     m = coco_map(samples, dets, n_classes=n_classes)
@@ -67,20 +73,71 @@ def _figures(samples: list[Sample], dets: list[np.ndarray], confidence: float, n
 
 
 def operating_point(samples: list[Sample], dets_by_nms: dict[float, list[np.ndarray]], n_classes: int = 1) -> dict:
-    """``{"confidence", "nms_iou", "f1"}``: the pair that maximizes F1 over the (pooled)
-    detections, ties to the earlier NMS IoU of :data:`NMS_IOUS` and the higher confidence."""
-    from .metrics import best_f1_confidence
-
+    """For each NMS IoU of :data:`NMS_IOUS`: a Platt calibration fitted on the (pooled)
+    detections, then the flat operating point on the calibrated scores
+    (:func:`.calibration.flat_operating_point`); the NMS IoU whose worst F1 over the window
+    is highest wins (ties: the earlier). ``{"confidence" (calibrated), "nms_iou", "f1",
+    "f1_window_min", "window", "peak_confidence", "peak_f1", "calibration"}``."""
     best = None
     for t in NMS_IOUS:
-        conf, f1 = best_f1_confidence(samples, dets_by_nms[t], n_classes=n_classes, floor=SCORE_FLOOR)
-        if best is None or f1 > best["f1"]:
-            best = {"confidence": round(conf, 6), "nms_iou": t, "f1": round(f1, 4)}
+        scores, tp, n_gt = labelled(samples, dets_by_nms[t], n_classes=n_classes)
+        cal = fit_platt(scores, tp)
+        op = flat_operating_point(apply(scores, cal), tp, n_gt)
+        if best is None or op["f1_window_min"] > best["f1_window_min"]:
+            best = {**op, "nms_iou": t, "calibration": cal}
     return best
 
 
+def _transfer(per_fold: list[dict], op: dict, n_classes: int) -> dict:
+    """Each fold scored at the one operating point (its held-out detections calibrated by the
+    pooled fit), its own best confidence and the gap to the chosen one, its ECE raw, with the
+    pooled calibration and cross-fitted (calibration fitted on the other folds only); and the
+    pooled ECEs. Fills the fold records in place; returns the pooled calibration record."""
+    nms, cal = op["nms_iou"], op["calibration"]
+    raw = [labelled(f["_samples"], f["_dets"][nms], n_classes=n_classes) for f in per_fold]
+    crossed = []
+    for k, rec in enumerate(per_fold):
+        te, dets = rec.pop("_samples"), calibrated(rec.pop("_dets")[nms], cal)
+        rec.update(_figures(te, dets, op["confidence"], n_classes))
+        own_c, own_f1 = best_f1_confidence(te, dets, n_classes=n_classes, floor=SCORE_FLOOR)
+        others = [r for j, r in enumerate(raw) if j != k]
+        fit = fit_platt(np.concatenate([r[0] for r in others]), np.concatenate([r[1] for r in others]))
+        crossed.append((apply(raw[k][0], fit), raw[k][1]))
+        rec.update(best_confidence=round(own_c, 4), best_f1=round(own_f1, 4),
+                   confidence_gap=round(own_c - op["confidence"], 4),
+                   ece_raw=round(expected_calibration_error(*raw[k][:2]), 4),
+                   ece=round(expected_calibration_error(apply(raw[k][0], cal), raw[k][1]), 4),
+                   ece_cross_fitted=round(expected_calibration_error(*crossed[k]), 4))
+    every = [np.concatenate([r[i] for r in raw]) for i in (0, 1)]
+    gaps = [f["confidence_gap"] for f in per_fold]
+    return {**cal, "fitted_on": f"pooled held-out detections scored >= {FIT_FLOOR} at NMS IoU {nms}",
+            "ece_raw": round(expected_calibration_error(*every), 4),
+            "ece": round(expected_calibration_error(apply(every[0], cal), every[1]), 4),
+            "ece_cross_fitted": round(expected_calibration_error(np.concatenate([c[0] for c in crossed]),
+                                                                 np.concatenate([c[1] for c in crossed])), 4),
+            "best_confidence_spread": round(max(f["best_confidence"] for f in per_fold)
+                                            - min(f["best_confidence"] for f in per_fold), 4),
+            "largest_confidence_gap": max(gaps, key=abs)}
+
+
+def save_held_out(path: str | Path, names: list[str], dets_by_nms: dict[float, list[np.ndarray]]) -> Path:
+    """The pooled held-out detections as ``.npz``: ``names`` (image order) and, per NMS IoU
+    ``t``, ``nms_<t>`` ``(n, 7)`` rows ``image, x_min, y_min, x_max, y_max, score, class``
+    (raw scores), so that the operating point can be studied without training again."""
+    from ..io import atomic_write_bytes
+
+    arrays = {"names": np.array(names)}
+    for t, dets in dets_by_nms.items():
+        rows = [np.column_stack([np.full(len(d), i), np.asarray(d, float).reshape(-1, 6)]) for i, d in enumerate(dets)]
+        arrays[f"nms_{t}"] = np.concatenate(rows) if rows else np.zeros((0, 7))
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    return atomic_write_bytes(path, buf.getvalue())
+
+
 def cross_validate(samples: list[Sample], classes: list[str], cfg: TrainConfig, *, folds: int = 3,
-                   work_dir: str | Path | None = None, progress: bool = False, log=None) -> dict:
+                   work_dir: str | Path | None = None, progress: bool = False, log=None,
+                   held_out_path: str | Path | None = None) -> dict:
     """Train one model per fold on the other folds (``cfg``, its own validation split again
     whole scenes), predict the held-out fold, pool, choose :func:`operating_point`, and score
     each fold and the pool at it. The record that goes into the final model's header."""
@@ -110,19 +167,24 @@ def cross_validate(samples: list[Sample], classes: list[str], cfg: TrainConfig, 
                              "best_epoch": tr_rec["best_epoch"], "epochs_run": tr_rec["epochs_run"],
                              "stop": tr_rec["stop"], "train_minutes": round(tr_rec["train_seconds"] / 60, 1),
                              "own_confidence": header["confidence"]})
+    if held_out_path:
+        save_held_out(held_out_path, [x.name for x in pooled_samples], pooled)
     op = operating_point(pooled_samples, pooled, len(classes))
-    for rec in per_fold:
-        rec.update(_figures(rec.pop("_samples"), rec.pop("_dets")[op["nms_iou"]], op["confidence"], len(classes)))
-    pooled_fig = _figures(pooled_samples, pooled[op["nms_iou"]], op["confidence"], len(classes))
+    calibration = _transfer(per_fold, op, len(classes))
+    pooled_fig = _figures(pooled_samples, calibrated(pooled[op["nms_iou"]], op["calibration"]), op["confidence"],
+                          len(classes))
     say(f"cross-validation: pooled held-out F1 {pooled_fig['f1']:.3f}, mAP@50 {pooled_fig['map50']:.3f} at "
-        f"confidence {op['confidence']:.3f}, NMS IoU {op['nms_iou']}")
+        f"calibrated confidence {op['confidence']:.3f} (F1 >= {op['f1_window_min']:.3f} within "
+        f"+-{op['window']}), NMS IoU {op['nms_iou']}; ECE {calibration['ece_raw']:.3f} raw, "
+        f"{calibration['ece_cross_fitted']:.3f} calibrated (cross-fitted)")
     return {"folds": folds, "split": "whole scenes (ORB + RANSAC homography), balanced by several plants in view",
-            "seed": cfg.seed, "operating_point": op, "pooled": pooled_fig, "per_fold": per_fold}
+            "seed": cfg.seed, "operating_point": {k: v for k, v in op.items() if k != "calibration"},
+            "calibration": calibration, "pooled": pooled_fig, "per_fold": per_fold}
 
 
 def train_cross_validated(samples: list[Sample], classes: list[str], out_path: str | Path, cfg: TrainConfig, *,
                           folds: int = 3, data_label: str = "", progress: bool = True, log=None,
-                          domain: str | None = None) -> dict:
+                          domain: str | None = None, held_out_path: str | Path | None = None) -> dict:
     """:func:`cross_validate`, then train on every sample and write the model with the
     pooled operating point and the cross-validated figures in its header; returns the header.
 
@@ -130,7 +192,7 @@ def train_cross_validated(samples: list[Sample], classes: list[str], out_path: s
     the final model takes the weights after the folds' median best epoch of the same
     schedule (``final_epochs`` in the record), so that the procedure the figures describe is
     the one that made the model."""
-    cv = cross_validate(samples, classes, cfg, folds=folds, progress=progress, log=log)
+    cv = cross_validate(samples, classes, cfg, folds=folds, progress=progress, log=log, held_out_path=held_out_path)
     cv["final_epochs"] = max(1, int(np.median([f["best_epoch"] for f in cv["per_fold"]])))
     final = replace(cfg, val_fraction=0.0, stop_epoch=cv["final_epochs"])
     return train(samples, classes, out_path, final, data_label=data_label, progress=progress, log=log,

@@ -15,6 +15,7 @@ import numpy as np
 
 from ..errors import FieldevalError
 from .boxes import Letterbox, cxcywh_to_xyxy, from_input, letterbox, nms
+from .calibration import apply
 from .torch_state import torch_threads
 
 MAX_DETECTIONS = 300
@@ -77,6 +78,7 @@ class GridCnnDetector:
                 raise FieldevalError(f"model {self.path}: weights do not fit the architecture in its header "
                                      f"({str(exc).splitlines()[0]})") from None
             self.model = fuse_conv_bn(model.eval())
+        self.calibration = header.get("calibration")   # scores as probabilities (.calibration); None: raw
         self.classes = list(header["classes"])
         self.stride = int(arch["stride"])
         self.input_size_px = _check_size(input_size_px or header["input_size_px"], self.stride, f"model {self.path}")
@@ -89,14 +91,15 @@ class GridCnnDetector:
         self._torch = torch
 
     def raw(self, blob: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Network + decoding: centre-size boxes ``(N, 4)`` and class scores ``(N, C)``."""
+        """Network + decoding: centre-size boxes ``(N, 4)`` and class scores ``(N, C)``,
+        calibrated when the model file carries a calibration (``header["calibration"]``)."""
         from .model import decode
 
         torch = self._torch
         with torch_threads(self._threads), torch.inference_mode():
             out = decode(self.model(torch.from_numpy(blob)), self.model.anchors, self.stride, self.model.n_classes)[0]
         out = out.numpy()
-        return out[:, :4], out[:, 5:]
+        return out[:, :4], apply(out[:, 5:], self.calibration)
 
     def detect(self, image_bgr: np.ndarray, confidence: float | None = None) -> np.ndarray:
         """``(n, 6)`` detections with class (``confidence`` overrides the model's threshold)."""

@@ -4,7 +4,8 @@ Assignment: a ground-truth box goes to every anchor whose width and height ratio
 are within ``anchor_t`` (4), in the cell holding its centre and in the two neighbouring
 cells nearest to the centre (YOLOv5: more positives, offsets in (-0.5, 1.5)).
 Loss = ``w_box * (1 - CIoU)`` over positives + ``w_obj * BCE(objectness, IoU target)``
-over all anchors + ``w_cls * BCE(class)`` over cells holding a box, times the batch size.
+over all anchors (``obj_iou_ratio`` r < 1: target ``(1 - r) + r IoU``, scores that separate plant
+from background more sharply) + ``w_cls * BCE(class)`` over cells holding a box, times the batch size.
 """
 
 from __future__ import annotations
@@ -74,8 +75,9 @@ def build_targets(targets: torch.Tensor, anchors_px: torch.Tensor, stride: int, 
 
 class GridLoss(nn.Module):
     def __init__(self, anchors_px: list, stride: int, n_classes: int, *, w_box: float = 0.05, w_obj: float = 1.0,
-                 w_cls: float = 0.5, anchor_t: float = 4.0):
+                 w_cls: float = 0.5, anchor_t: float = 4.0, obj_iou_ratio: float = 1.0):
         super().__init__()
+        self.obj_iou_ratio = float(obj_iou_ratio)
         self.register_buffer("anchors", torch.tensor(anchors_px, dtype=torch.float32))
         self.stride, self.n_classes = stride, n_classes
         self.w_box, self.w_obj, self.w_cls, self.anchor_t = w_box, w_obj, w_cls, anchor_t
@@ -95,7 +97,9 @@ class GridLoss(nn.Module):
             iou = ciou(torch.cat([pxy, pwh], 1), tbox)
             lbox = (1.0 - iou).mean()
             pos = ((b * na + a) * grid + gy) * grid + gx
-            tobj = tobj.scatter_reduce(0, pos, iou.detach().clamp(0).to(tobj.dtype), reduce="amax", include_self=True)
+            r = self.obj_iou_ratio                          # YOLOv5's gr: target (1 - r) + r * IoU
+            target = (1.0 - r) + r * iou.detach().clamp(0)
+            tobj = tobj.scatter_reduce(0, pos, target.to(tobj.dtype), reduce="amax", include_self=True)
             cell = (b * grid + gy) * grid + gx
             ucell, inv = torch.unique(cell, return_inverse=True)
             tc = torch.zeros(len(ucell) * self.n_classes)
