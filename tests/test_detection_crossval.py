@@ -99,6 +99,12 @@ def test_cross_validated_model_carries_the_pooled_operating_point(tmp_path):
     for f in cv["per_fold"]:
         assert f["confidence_gap"] == pytest.approx(f["best_confidence"] - op["confidence"], abs=1e-4)
         assert all(np.isnan(f[k]) or 0 <= f[k] <= 1 for k in ("ece_raw", "ece", "ece_cross_fitted"))
+    # each fold also scored at the point chosen from the other folds alone; the pool sums them
+    without = cv["calibration"]["pooled_chosen_without_fold"]
+    for rule, get in (("flat", lambda f: f["chosen_without_fold"]), ("peak", lambda f: f["chosen_without_fold"]["peak"])):
+        assert [without[rule][k] for k in ("tp", "fp", "fn")] == [sum(get(f)[k] for f in cv["per_fold"])
+                                                                  for k in ("tp", "fp", "fn")]
+        assert without[rule]["tp"] + without[rule]["fn"] == sum(len(s.boxes_px) for s in samples)
     assert cal["best_confidence_spread"] == pytest.approx(
         max(f["best_confidence"] for f in cv["per_fold"]) - min(f["best_confidence"] for f in cv["per_fold"]), abs=1e-4)
 

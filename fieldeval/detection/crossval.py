@@ -88,15 +88,48 @@ def operating_point(samples: list[Sample], dets_by_nms: dict[float, list[np.ndar
     return best
 
 
+def _chosen_without(per_fold: list[dict], k: int, n_classes: int) -> dict:
+    """Fold ``k`` scored at the operating point (calibration, confidence, NMS IoU) that
+    :func:`operating_point` chooses from the other folds' pooled detections alone: how the
+    rule transfers to scenes it never saw; also at the peak of the same calibrated F1."""
+    from .metrics import prf_at
+
+    others = [f for j, f in enumerate(per_fold) if j != k]
+    samples = [s for f in others for s in f["_samples"]]
+    op = operating_point(samples, {t: [d for f in others for d in f["_dets"][t]] for t in NMS_IOUS}, n_classes)
+    dets = calibrated(per_fold[k]["_dets"][op["nms_iou"]], op["calibration"])
+    flat = prf_at(per_fold[k]["_samples"], dets, op["confidence"], n_classes=n_classes)
+    peak = prf_at(per_fold[k]["_samples"], dets, op["peak_confidence"], n_classes=n_classes)
+    return {"confidence": op["confidence"], "nms_iou": op["nms_iou"],
+            **{k2: flat[k2] for k2 in ("tp", "fp", "fn")}, "f1": round(flat["f1"], 4),
+            "peak_confidence": op["peak_confidence"], "peak": {k2: peak[k2] for k2 in ("tp", "fp", "fn")},
+            "f1_at_peak": round(peak["f1"], 4)}
+
+
+def _pooled_without(per_fold: list[dict]) -> dict:
+    """Pooled P/R/F1 when every fold is scored at the point chosen without it (flat and peak rules)."""
+    from ..evaluation.detection import prf
+
+    out = {}
+    for name, get in (("flat", lambda f: f["chosen_without_fold"]), ("peak", lambda f: f["chosen_without_fold"]["peak"])):
+        tp, fp, fn = (sum(get(f)[k] for f in per_fold) for k in ("tp", "fp", "fn"))
+        p, r, f1 = prf(tp, fp, fn)
+        out[name] = {"precision": round(p, 4), "recall": round(r, 4), "f1": round(f1, 4), "tp": tp, "fp": fp, "fn": fn}
+    return out
+
+
 def _transfer(per_fold: list[dict], op: dict, n_classes: int) -> dict:
     """Each fold scored at the one operating point (its held-out detections calibrated by the
     pooled fit), its own best confidence and the gap to the chosen one, its ECE raw, with the
-    pooled calibration and cross-fitted (calibration fitted on the other folds only); and the
-    pooled ECEs. Fills the fold records in place; returns the pooled calibration record."""
+    pooled calibration and cross-fitted (calibration fitted on the other folds only), and at
+    the point chosen without it (:func:`_chosen_without`); and the pooled ECEs. Fills the
+    fold records in place; returns the pooled calibration record."""
     nms, cal = op["nms_iou"], op["calibration"]
     raw = [labelled(f["_samples"], f["_dets"][nms], n_classes=n_classes) for f in per_fold]
+    without = [_chosen_without(per_fold, k, n_classes) for k in range(len(per_fold))]
     crossed = []
     for k, rec in enumerate(per_fold):
+        rec["chosen_without_fold"] = without[k]
         te, dets = rec.pop("_samples"), calibrated(rec.pop("_dets")[nms], cal)
         rec.update(_figures(te, dets, op["confidence"], n_classes))
         own_c, own_f1 = best_f1_confidence(te, dets, n_classes=n_classes, floor=SCORE_FLOOR)
@@ -117,7 +150,7 @@ def _transfer(per_fold: list[dict], op: dict, n_classes: int) -> dict:
                                                                  np.concatenate([c[1] for c in crossed])), 4),
             "best_confidence_spread": round(max(f["best_confidence"] for f in per_fold)
                                             - min(f["best_confidence"] for f in per_fold), 4),
-            "largest_confidence_gap": max(gaps, key=abs)}
+            "largest_confidence_gap": max(gaps, key=abs), "pooled_chosen_without_fold": _pooled_without(per_fold)}
 
 
 def save_held_out(path: str | Path, names: list[str], dets_by_nms: dict[float, list[np.ndarray]]) -> Path:
