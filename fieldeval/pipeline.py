@@ -9,12 +9,14 @@ not hand-wired. Each stage's outputs are stored under a key = sha256(stage name,
 version, fieldeval's source code, its pipeline sections, the keys of its inputs); a stage
 whose key is unchanged is loaded from the cache instead of run (DVC-style). Each entry's index
 records the sha256 of its files, checked on every load, so a flipped bit, a truncated file
-or a garbled index is recomputed (with a one-line warning), never served. The runner knows
-nothing about sprayers.
+or a garbled index is recomputed (with a one-line warning), never served. With several
+threads (``fieldeval run LOG -j N``) the stages whose inputs are done run side by side, with
+the outputs of one thread. The runner knows nothing about sprayers.
 """
 
 from __future__ import annotations
 
+import contextvars
 import errno
 import hashlib
 import inspect
@@ -24,8 +26,10 @@ import os
 import shutil
 import socket
 import sys
+import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -203,6 +207,7 @@ class StageCache:
 
     def __init__(self, root: Path | None, warn: Callable[[str], None] = warn) -> None:
         self.root, self.warn = root, warn
+        self._lock = threading.Lock()   # stages may save from several threads (run_stages)
         if root is not None:
             try:
                 root.mkdir(parents=True, exist_ok=True)
@@ -211,15 +216,19 @@ class StageCache:
                 self._give_up(exc)
 
     def _give_up(self, exc: OSError) -> None:
-        where = f": {exc.filename}" if exc.filename and str(exc.filename) != str(self.root) else ""
-        self.warn(f"cache folder {self.root} cannot be used ({exc.strerror or exc}{where}); "
-                  "running without the cache")
-        self.root = None
+        with self._lock:
+            if self.root is None:
+                return          # another thread's save gave up first and said so
+            where = f": {exc.filename}" if exc.filename and str(exc.filename) != str(self.root) else ""
+            self.warn(f"cache folder {self.root} cannot be used ({exc.strerror or exc}{where}); "
+                      "running without the cache")
+            self.root = None
 
     def load(self, stage_name: str, key: str) -> Outputs | None:
-        if self.root is None:
+        root = self.root   # once: another thread may give the cache up meanwhile
+        if root is None:
             return None
-        folder = self.root / stage_name / key
+        folder = root / stage_name / key
         try:
             return _load(folder, stage_name, key)
         except CacheEntryDamaged as exc:
@@ -231,10 +240,11 @@ class StageCache:
             return None
 
     def save(self, stage_name: str, key: str, encoded: Encoded) -> None:
-        if self.root is None:
+        root = self.root
+        if root is None:
             return
         try:
-            _save(encoded, self.root / stage_name / key, stage_name, key)
+            _save(encoded, root / stage_name / key, stage_name, key)
         except OSError as exc:
             self._give_up(exc)
 
@@ -247,41 +257,99 @@ class RunResult:
     seconds: dict[str, float] = field(default_factory=dict)
 
 
+def _run_stage(s: Stage, res: RunResult, *, log: Any, cfg: Pipeline, cache: StageCache,
+               progress: Callable[[str, str], None] | None) -> None:
+    """Load one stage's outputs from the cache or run it on its inputs' outputs, into ``res``."""
+    key = res.keys[s.name]
+    t0 = time.perf_counter()
+    off = [sec for sec in s.sections if getattr(cfg.section(sec), "enabled", True) is False]
+    loaded = cache.load(s.name, key)
+    if loaded is not None:
+        s.check_outputs(loaded)
+        res.outputs[s.name], res.cached[s.name] = loaded, True
+    else:
+        if progress and not off:
+            progress(s.name, "running")
+        kwargs = {d: res.outputs[d] for d in s.inputs}
+        params = inspect.signature(s.func).parameters
+        if "log" in params:
+            kwargs["log"] = log
+        if "cfg" in params:
+            kwargs["cfg"] = cfg.only(s.sections)
+        encoded = _encode(s.func(**kwargs))
+        # later stages see exactly what a warm run loads, with or without a cache
+        decoded = _decode(encoded)
+        s.check_outputs(decoded)   # before it is stored: a broken contract is a bug
+        cache.save(s.name, key, encoded)
+        res.outputs[s.name], res.cached[s.name] = decoded, False
+    res.seconds[s.name] = time.perf_counter() - t0
+    if progress:
+        progress(s.name, f"off ([{off[0]}].enabled = false)" if off else
+                 "cached" if res.cached[s.name] else f"done in {res.seconds[s.name]:.2f} s")
+
+
+def _one_at_a_time(progress: Callable[[str, str], None]) -> Callable[[str, str], None]:
+    """``progress`` called by one thread at a time (its lines never interleave)."""
+    lock = threading.Lock()
+
+    def report(stage_name: str, state: str) -> None:
+        with lock:
+            progress(stage_name, state)
+    return report
+
+
+def _run_concurrently(order: list[Stage], run_one: Callable[[Stage], None], threads: int) -> None:
+    """``run_one`` of every stage on ``threads`` threads, each stage as soon as its inputs are
+    done and a thread is free (in ``order`` among those ready). The first stage to fail stops
+    the run: no stage starts after it, those running finish, and its exception is raised (a
+    later failure of a running stage is dropped). Each stage runs in a copy of this thread's
+    context (the frame workers' setting is a ContextVar)."""
+    waiting, done = list(order), set()
+    running: dict[Future, Stage] = {}
+    failure: BaseException | None = None
+    with ThreadPoolExecutor(max_workers=threads, thread_name_prefix="fieldeval-stage") as pool:
+        while True:
+            ready = [s for s in waiting if all(d in done for d in s.inputs)] if failure is None else []
+            for s in ready[:threads - len(running)]:
+                waiting.remove(s)
+                running[pool.submit(contextvars.copy_context().run, run_one, s)] = s
+            if not running:
+                break
+            finished, _ = wait(running, return_when=FIRST_COMPLETED)
+            for fut in sorted(finished, key=lambda f: order.index(running[f])):
+                s = running.pop(fut)
+                if fut.exception() is None:
+                    done.add(s.name)
+                elif failure is None:
+                    failure = fut.exception()
+    if failure is not None:
+        raise failure
+
+
 def run_stages(stages: list[Stage], *, log: Any, log_key: str, cfg: Pipeline, cache_dir: Path | None,
-               progress: Callable[[str, str], None] | None = None) -> RunResult:
-    """Run (or load from ``cache_dir``) every stage in dependency order. Cache entries are
+               progress: Callable[[str, str], None] | None = None, threads: int = 1) -> RunResult:
+    """Run (or load from ``cache_dir``) every stage after its inputs. Cache entries are
     verified on load (see :class:`StageCache`); a bad cache never stops a run. Each stage's
-    ``cfg`` is ``cfg.only(stage.sections)``: it can read no section its cache key misses."""
-    outputs: dict[str, Outputs] = {}
-    keys: dict[str, str] = {}
-    cached: dict[str, bool] = {}
-    seconds: dict[str, float] = {}
+    ``cfg`` is ``cfg.only(stage.sections)``: it can read no section its cache key misses.
+    ``threads > 1``: stages whose inputs are done run at the same time, on that many threads
+    (:func:`_run_concurrently`; ``fieldeval run LOG -j N``), with the same outputs as one."""
+    order = topological(stages)
+    res = RunResult({}, {}, {}, {})
+    for s in order:   # keys need only the inputs' keys: all of them before any stage runs
+        res.keys[s.name] = stage_key(s, cfg, {"log": log_key, **{d: res.keys[d] for d in s.inputs}})
     cache = StageCache(cache_dir)
-    for s in topological(stages):
-        input_keys = {"log": log_key, **{d: keys[d] for d in s.inputs}}
-        key = keys[s.name] = stage_key(s, cfg, input_keys)
-        t0 = time.perf_counter()
-        off = [sec for sec in s.sections if getattr(cfg.section(sec), "enabled", True) is False]
-        loaded = cache.load(s.name, key)
-        if loaded is not None:
-            s.check_outputs(loaded)
-            outputs[s.name], cached[s.name] = loaded, True
-        else:
-            if progress and not off:
-                progress(s.name, "running")
-            kwargs = {d: outputs[d] for d in s.inputs}
-            params = inspect.signature(s.func).parameters
-            if "log" in params:
-                kwargs["log"] = log
-            if "cfg" in params:
-                kwargs["cfg"] = cfg.only(s.sections)
-            encoded = _encode(s.func(**kwargs))
-            # later stages see exactly what a warm run loads, with or without a cache
-            outputs[s.name], cached[s.name] = _decode(encoded), False
-            s.check_outputs(outputs[s.name])   # before it is stored: a broken contract is a bug
-            cache.save(s.name, key, encoded)
-        seconds[s.name] = time.perf_counter() - t0
-        if progress:
-            progress(s.name, f"off ([{off[0]}].enabled = false)" if off else
-                     "cached" if cached[s.name] else f"done in {seconds[s.name]:.2f} s")
-    return RunResult(outputs, keys, cached, seconds)
+    if progress is not None and threads > 1:
+        progress = _one_at_a_time(progress)
+
+    def run_one(s: Stage) -> None:
+        _run_stage(s, res, log=log, cfg=cfg, cache=cache, progress=progress)
+
+    if threads > 1:
+        _run_concurrently(order, run_one, threads)
+    else:
+        for s in order:
+            run_one(s)
+    res.outputs = {s.name: res.outputs[s.name] for s in order}   # in stage order, however they finished
+    res.cached = {s.name: res.cached[s.name] for s in order}
+    res.seconds = {s.name: res.seconds[s.name] for s in order}
+    return res

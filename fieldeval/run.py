@@ -107,8 +107,9 @@ def run_log(log_path: str | Path, out_dir: str | Path, *, pipeline: str | None =
     (``log.damage_report()``). ``overrides`` set pipeline keys (``{"schedule.margin_m": 0.02}``)
     over the file's; they are recorded in metrics.json and manifest.json. ``keep``: files or
     folders inside ``out_dir`` that the new results must not replace (a run registry there).
-    ``frame_workers``: processes that decode and detect frames (:mod:`.stages.detect_workers`;
-    the results do not depend on it)."""
+    ``frame_workers``: processes that decode and detect frames (:mod:`.stages.detect_workers`),
+    and threads on which stages whose inputs are ready run at the same time
+    (:func:`~fieldeval.pipeline.run_stages`); the results do not depend on it."""
     log_path = Path(log_path)
     out_dir = Path(out_dir)
     cache = output_cache_folder(out_dir, cache_dir)  # OUT checked first: one line, before the replay
@@ -116,12 +117,15 @@ def run_log(log_path: str | Path, out_dir: str | Path, *, pipeline: str | None =
     with open_log(log_path, salvage=salvage) as log:
         pipe_path = pipeline_for_log(log, pipeline)
         cfg = load_pipeline(pipe_path, overrides)
-        check_bindings(log, cfg.topics.to_dict(), cfg.rig.n_nozzles)   # before any stage, cached or not
-        if cfg.detect.detector == "recorded":                          # the robot's own boxes: topic, type, layout
-            detections_topic(log, cfg.topics.to_dict())
-        log_sha = file_sha256(log_path)
         with detect_workers.frame_workers(frame_workers):
-            result = run_stages(STAGES, log=log, log_key=log_sha, cfg=cfg, cache_dir=cache, progress=progress)
+            if cfg.detect.detector != "recorded":
+                detect_workers.start_early()                           # beside the checks and the read stage
+            check_bindings(log, cfg.topics.to_dict(), cfg.rig.n_nozzles)   # before any stage, cached or not
+            if cfg.detect.detector == "recorded":                      # the robot's own boxes: topic, type, layout
+                detections_topic(log, cfg.topics.to_dict())
+            log_sha = file_sha256(log_path)
+            result = run_stages(STAGES, log=log, log_key=log_sha, cfg=cfg, cache_dir=cache, progress=progress,
+                                threads=frame_workers)
         log_format = log.format
     wall_s = time.perf_counter() - t_start
     n_frames = int(len(result.outputs["detect"]["frames"]))

@@ -47,10 +47,8 @@ def stage_out():
     valves["log_time_ns"] = valves["t_ns"]
     for i in range(n):
         valves[f"open_{i}"] = [i in on for _, on in STATES]
-    intervals = pd.DataFrame({"nozzle": pd.Series([], dtype="int64"), "t_open_ns": pd.Series([], dtype="int64"),
-                              "t_close_ns": pd.Series([], dtype="int64")})
     read = {"pressure": pd.DataFrame({"t_ns": t, "pressure_pa": p}), "valves": valves}
-    out = control.func(read=read, schedule={"intervals": intervals}, cfg=cfg)
+    out = control.func(read=read, cfg=cfg)
     control.check_outputs(out)                                          # the declared columns and dtypes
     return out, p_ref
 
@@ -104,5 +102,5 @@ def test_recorded_indices_by_hand(stage_out):
 
 def test_disabled_control_has_no_table():
     cfg = load_pipeline(ROOT / "pipelines" / "zhou2021.toml", {"control.enabled": False})
-    out = control.func(read={}, schedule={}, cfg=cfg)
+    out = control.func(read={}, cfg=cfg)
     assert set(out) == {"metrics"} and out["metrics"]["available"] is False

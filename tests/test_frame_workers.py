@@ -1,9 +1,14 @@
-"""Frame workers (``fieldeval run LOG -j N``): the same outputs as one process (numbers within
-tests/numeric.py's tolerances: a worker runs the CNN on one torch thread, whose oneDNN
-kernels may differ in the last bits), on logs with frames that must be skipped (swapped
-stamps, a cut JPEG, an oversized frame)."""
+"""Frame workers and stages side by side (``fieldeval run LOG -j N``): the same outputs as one
+process, on logs with frames that must be skipped (swapped stamps, a cut JPEG, an oversized
+frame): byte for byte with the classical detector, from a cold and a warm cache; with the
+CNN, numbers within tests/numeric.py's tolerances (a worker runs it on one torch thread,
+whose oneDNN kernels may differ in the last bits)."""
 
 from __future__ import annotations
+
+import json
+import subprocess
+import sys
 
 import hostile
 import pytest
@@ -29,9 +34,26 @@ def test_frame_workers_give_the_outputs_of_one_process(faulty_log, tmp_path):
     with pytest.warns(UserWarning, match=skipped):
         two = run_log(faulty_log, tmp_path / "two", frame_workers=2)
     assert_runs_agree(tmp_path / "one", tmp_path / "two")
+    assert same_bytes(tmp_path / "one", tmp_path / "two")
     statuses = set(one.table("detect.frames")["status"])
     assert {"ok", "oversized"} <= statuses and len(statuses) >= 3       # the skipped frames went through the workers
     assert two.table("detect.detections").shape[0] > 0
+    assert not any(two.metrics["performance"]["stages_from_cache"].values())
+    with pytest.warns(UserWarning, match=skipped):                      # warm: every stage from the cache
+        warm = run_log(faulty_log, tmp_path / "two", frame_workers=2)
+    assert all(warm.metrics["performance"]["stages_from_cache"].values())
+    assert same_bytes(tmp_path / "one", tmp_path / "two")
+
+
+def same_bytes(a, b) -> bool:
+    """Every table file and metrics.json (less its wall-clock ``performance``) of two runs
+    byte for byte (json.dumps of the parsed document: the file's own key order and numbers)."""
+    def content(run_dir):
+        m = json.loads((run_dir / "metrics.json").read_text())
+        m.pop("performance")
+        tables = {p.name: p.read_bytes() for p in sorted((run_dir / "tables").glob("*.parquet"))}
+        return json.dumps(m), tables
+    return content(a) == content(b)
 
 
 def test_batches_keep_log_order_and_cover_every_frame():
@@ -54,3 +76,29 @@ def test_cnn_in_frame_workers_gives_the_outputs_of_one_process(tmp_path):
     run_log(log, tmp_path / "two", frame_workers=2)
     assert_runs_agree(tmp_path / "one", tmp_path / "two")
     assert one.metrics["detection"]["f1"] > 0.9
+
+
+def test_the_forkserver_starts_early_and_the_workers_fork_from_it():
+    """``start_early`` (run_log calls it before the read stage) starts nothing without frame
+    workers; with them, a forkserver at once, the one the frame workers' pool forks from."""
+    code = """
+import os
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import forkserver
+from fieldeval.stages import detect_workers as dw
+
+with dw.frame_workers(1):
+    dw.start_early()
+assert forkserver._forkserver._forkserver_pid is None, "started without frame workers"
+with dw.frame_workers(2):
+    dw.start_early()
+server = forkserver._forkserver._forkserver_pid
+assert server is not None and os.waitpid(server, os.WNOHANG) == (0, 0), "no forkserver running"
+with ProcessPoolExecutor(max_workers=2, mp_context=dw._context()) as pool:
+    parents = {f.result() for f in [pool.submit(os.getppid) for _ in range(4)]}
+assert parents == {server}, (parents, server)
+print("ok")
+"""
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         cwd=hostile.ROOT)
+    assert res.returncode == 0 and res.stdout.strip() == "ok", res.stderr[-2000:]

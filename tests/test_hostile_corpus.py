@@ -408,7 +408,7 @@ def test_damaged_cache_entry_is_recomputed(case, replays, tmp_path):
     assert _cache_warnings(res), "no warning about the damaged cache entry:\n" + res.describe()
     assert {k: v for k, v in m.items() if k != "performance"} == \
         {k: v for k, v in clean.metrics.items() if k != "performance"}
-    for table in ("read.pressure.parquet", "control.flow.parquet"):
+    for table in ("read.pressure.parquet", "volume.flow.parquet"):
         pd.testing.assert_frame_equal(pd.read_parquet(out / "tables" / table),
                                       pd.read_parquet(clean.out / "tables" / table), obj=table)
     second = run(h.E1, out)          # and the repaired cache serves the next run, silently

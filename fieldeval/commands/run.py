@@ -184,8 +184,9 @@ def add_subcommands(sub) -> None:
     p.add_argument("--cache", help="stage cache folder (default: OUT/.fieldeval-cache)")
     p.add_argument("-j", "--jobs", type=int, default=1,
                    help="worker processes (default: %(default)s): several logs are replayed in parallel, one log "
-                        "per worker; a single log has its frames decoded and detected in parallel. Results are the "
-                        "same for any number")
+                        "per worker; a single log has its frames decoded and detected in parallel, and the stages "
+                        "that do not wait for detection (pressure control) run beside it. Results are the same "
+                        "for any number")
     p.add_argument("--scheduler", metavar="ADDRESS",
                    help="run the logs on this running dask.distributed scheduler (tcp://host:port), one task "
                         "per log; its workers must see the same paths (docs/cluster.md)")

@@ -88,7 +88,7 @@ def build(out_dir: Path, logs: list[str] | None, runs_dir: Path, progress: bool,
 
     flows = {}
     for name, run in runs.items():
-        flow = table_of(run, "control.flow")  # the model behind chemical.saving
+        flow = table_of(run, "volume.flow")  # the model behind chemical.saving
         if flow is None or m_hydraulic(run.metrics) is False:
             flow = table_of(run, "actuate.flow")
         if flow is not None:

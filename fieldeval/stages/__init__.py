@@ -13,5 +13,6 @@ from .localize import localize
 from .read import read
 from .register import register
 from .schedule import schedule
+from .volume import volume
 
-STAGES = [read, detect, localize, register, schedule, actuate, footprint, control, deposition, evaluate]
+STAGES = [read, detect, localize, register, schedule, actuate, footprint, control, volume, deposition, evaluate]

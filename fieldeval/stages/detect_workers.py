@@ -9,6 +9,8 @@ log order, so the outputs are those of one process, byte for byte. At most
 
 Every detector can run in workers; a CNN then runs in each on ``[detect].threads`` torch
 threads, and the workers send back ExG's verdict per frame for the stage's domain watch.
+Workers fork from a forkserver that has imported the detect stage; :func:`start_early`
+starts it at the beginning of a run, so that its import overlaps the read stage.
 The number of workers is a property of the run, not of the pipeline: it never enters a
 cache key.
 """
@@ -62,6 +64,17 @@ def _context():
         ctx.set_forkserver_preload(["fieldeval.stages.detect"])
         return ctx
     return multiprocessing.get_context("spawn")
+
+
+def start_early() -> None:
+    """Start the forkserver that the frame workers fork from, now, when this run has frame
+    workers: it imports the detect stage (about 1.5 s of CPU) on another core while this
+    process reads the log, instead of after. Returns at once; a server already running is kept."""
+    if _WORKERS.get() > 1 and "forkserver" in multiprocessing.get_all_start_methods():
+        from multiprocessing import forkserver
+
+        _context()
+        forkserver.ensure_running()
 
 
 def detect_frames(frames: Iterable, body) -> Iterator[tuple]:

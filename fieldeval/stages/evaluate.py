@@ -209,9 +209,9 @@ OUTPUTS: dict[str, Output] = {
 }
 
 
-@stage(version=3, sections=("pipeline", "rig", "schedule", "actuate", "evaluate", "survey"), outputs=OUTPUTS)
+@stage(version=4, sections=("pipeline", "rig", "schedule", "actuate", "evaluate", "survey"), outputs=OUTPUTS)
 def evaluate(read: dict, detect: dict, localize: dict, register: dict, schedule: dict, actuate: dict,
-             footprint: dict, control: dict, deposition: dict, cfg: Pipeline) -> dict:
+             footprint: dict, control: dict, volume: dict, deposition: dict, cfg: Pipeline) -> dict:
     """``metrics`` (the deterministic part of metrics.json) and ``plant_deviations``."""
     p = cfg.evaluate
     seed = int(cfg.info.seed)
@@ -231,14 +231,14 @@ def evaluate(read: dict, detect: dict, localize: dict, register: dict, schedule:
         metrics["correct_spray"] = _unavailable(reason)
         metrics["coverage"] = _unavailable(reason)
     metrics["chemical"] = chemical(actuate, read, cfg.actuate, cfg.rig.n_nozzles)
-    hydraulic = control["metrics"].get("replayed_volume")
+    hydraulic = volume.get("replayed_volume")
     if cfg.actuate.volume_model == "hydraulics" and hydraulic and metrics["chemical"].get("available", True):
         orifice = metrics["chemical"]
         metrics["chemical"] = {**stats.chemical_saving(hydraulic["target_l"], hydraulic["broadcast_l"]),
                                "model": f"hydraulics ({hydraulic['controller']})", "orifice": orifice}
     else:
         metrics["chemical"]["model"] = "orifice at the recorded pressure"
-    metrics["control"] = control["metrics"]
+    metrics["control"] = {**control["metrics"], **({"replayed_volume": hydraulic} if hydraulic else {})}
     metrics["deposition"] = deposition["metrics"]
     metrics["detection"] = detection_quality(detect, read, p.detection_iou)
     if "recorded_intervals" in read:
