@@ -38,6 +38,13 @@ def test_header_records_the_cross_validated_operating_point():
     assert len(set(names)) == 195                       # every photo held out exactly once
     tp, fp, fn = (sum(f[k] for f in cv["per_fold"]) for k in ("tp", "fp", "fn"))
     assert (cv["pooled"]["tp"], cv["pooled"]["fp"], cv["pooled"]["fn"]) == (tp, fp, fn)
+    # issue 23: calibrated scores, the flat point and how far each fold's own best lies from it
+    assert header["calibration"] == {k: cv["calibration"][k] for k in ("kind", "a", "b")}
+    op = cv["operating_point"]
+    assert op["f1_window_min"] <= op["f1"] <= op["peak_f1"] and op["window"] == 0.1
+    for f in cv["per_fold"]:
+        assert abs(f["best_confidence"] - op["confidence"] - f["confidence_gap"]) < 1e-3
+    assert cv["calibration"]["ece_cross_fitted"] < cv["calibration"]["ece_raw"]
 
 
 def test_real_pipeline_runs_the_real_model():

@@ -87,6 +87,37 @@ def test_a_scale_error_shows_as_a_trend_not_as_an_offset():
     assert got["n_matched"] == len(sv_c)                              # 8 m x 1 % = 80 mm < the gate
 
 
+def _plain_scores(reg_c, reg_row, sv_c, sv_row, cand, gate_m):
+    """The vote by brute force: every candidate against every registered plant of every row."""
+    score = np.zeros(len(cand), np.int64)
+    for k, c in enumerate(cand):
+        for x, r in zip(reg_c, reg_row):
+            cs = sv_c[sv_row == r]
+            score[k] += bool(len(cs)) and bool(np.min(np.abs(cs - (x + c))) <= gate_m)
+    return score
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_vote_by_binary_search_equals_brute_force(seed):
+    """Issue 22: the candidate vote grew with (registered x surveyed plants) per row (+20 MiB
+    on the 16x benchmark log); the pair search must give the brute-force scores exactly."""
+    from fieldeval.evaluation import survey_offset as so
+
+    rng = np.random.default_rng(seed)
+    sv_c = np.sort(rng.uniform(0, 12, 60))
+    sv_row = rng.integers(0, 3, 60)
+    keep = rng.random(60) > 0.15                                  # missed plants
+    reg_c = np.r_[sv_c[keep] - 0.13 + rng.normal(0, 0.004, keep.sum()), rng.uniform(0, 12, 6)]   # + weeds
+    reg_row = np.r_[sv_row[keep], rng.integers(0, 4, 6)]           # a row the survey lacks
+    gate = 0.05
+    sv = {int(r): np.sort(sv_c[sv_row == r]) for r in np.unique(sv_row)}
+    reg_of, d = so._pairs_within(reg_c, reg_row, sv, so.WINDOW_M + gate)
+    cand = np.unique(d[np.abs(d) <= so.WINDOW_M])
+    assert len(cand) > 50
+    np.testing.assert_array_equal(so._scores(reg_of, d, cand, gate), _plain_scores(reg_c, reg_row, sv_c, sv_row, cand, gate))
+    assert estimate_offset(reg_c, reg_row, sv_c, sv_row, gate_m=gate)["offset_m"] == pytest.approx(0.13, abs=0.003)
+
+
 def test_edges_no_plants_one_plant_window_edge_other_row():
     one_c, one_r = np.array([2.5]), np.array([1])
     assert estimate_offset([], [], one_c, one_r, gate_m=GATE_M) == {"available": False, "reason": "no registered plants"}

@@ -60,6 +60,42 @@ def _residuals(reg_c: np.ndarray, reg_row: np.ndarray, sv: dict, offset_m: float
     return d
 
 
+def _pairs_within(reg_c: np.ndarray, reg_row: np.ndarray, sv: dict, reach_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(registered index, d = surveyed - registered)`` of every same-row pair with
+    ``|d| <= reach_m``, by binary search: memory and time grow with the pairs, not with the
+    product of the plant counts (a field log has thousands of plants per row)."""
+    regs, ds = [np.zeros(0, np.int64)], [np.zeros(0)]
+    for row in np.unique(reg_row):
+        cs = sv.get(int(row))
+        if cs is None:
+            continue
+        idx = np.flatnonzero(reg_row == row)
+        c = reg_c[idx]
+        lo = np.searchsorted(cs, c - reach_m, side="left")
+        n = np.searchsorted(cs, c + reach_m, side="right") - lo
+        rep = np.repeat(np.arange(len(idx)), n)
+        j = lo[rep] + (np.arange(len(rep)) - np.repeat(np.cumsum(n) - n, n))
+        dd = cs[j] - c[rep]
+        keep = np.abs(dd) <= reach_m
+        regs.append(idx[rep][keep])
+        ds.append(dd[keep])
+    return np.concatenate(regs), np.concatenate(ds)
+
+
+def _scores(reg_of: np.ndarray, d: np.ndarray, cand: np.ndarray, gate_m: float) -> np.ndarray:
+    """Per candidate offset ``c``: how many registered plants have a pair with
+    ``|d - c| <= gate_m`` (each plant counted once). A plant's pairs give intervals
+    ``[d - gate, d + gate]``; merged per plant they are disjoint, so the count at ``c`` is
+    the intervals begun at or before ``c`` minus those ended before it."""
+    order = np.lexsort((d, reg_of))
+    r, dd = reg_of[order], d[order]
+    new = np.r_[True, (r[1:] != r[:-1]) | (dd[1:] - dd[:-1] > 2 * gate_m)] if len(r) else np.zeros(0, bool)
+    first = np.flatnonzero(new)
+    last = np.r_[first[1:] - 1, len(r) - 1] if len(first) else first
+    starts, ends = np.sort(dd[first] - gate_m), np.sort(dd[last] + gate_m)
+    return np.searchsorted(starts, cand, side="right") - np.searchsorted(ends, cand, side="left")
+
+
 def estimate_offset(reg_centre_m: np.ndarray, reg_row: np.ndarray, survey_centre_m: np.ndarray,
                     survey_row: np.ndarray, *, gate_m: float, window_m: float = WINDOW_M) -> dict:
     """The along-track offset ``survey - registered`` (module docstring):
@@ -72,19 +108,11 @@ def estimate_offset(reg_centre_m: np.ndarray, reg_row: np.ndarray, survey_centre
     if len(reg_c) == 0 or len(sv_c) == 0:
         return {"available": False, "reason": "no registered plants" if len(reg_c) == 0 else "no surveyed plants"}
     sv = {int(r): np.sort(sv_c[sv_row == r]) for r in np.unique(sv_row)}
-    pairs = [sv[int(r)][None, :] - reg_c[reg_row == r][:, None] for r in np.unique(reg_row) if int(r) in sv]
-    cand = np.concatenate([p.ravel() for p in pairs]) if pairs else np.zeros(0)
-    cand = np.unique(cand[np.abs(cand) <= window_m])
+    reg_of, d = _pairs_within(reg_c, reg_row, sv, window_m + gate_m)
+    cand = np.unique(d[np.abs(d) <= window_m])
     if len(cand) == 0:
         return {"available": False, "reason": f"no registered plant lies within {window_m} m of a surveyed plant of its row"}
-    score = np.zeros(len(cand), np.int64)
-    for row in np.unique(reg_row):
-        cs = sv.get(int(row))
-        if cs is None:
-            continue
-        q = reg_c[reg_row == row][None, :] + cand[:, None]
-        _, err = _nearest(cs, q.ravel())
-        score += (np.abs(err.reshape(q.shape)) <= gate_m).sum(axis=1)
+    score = _scores(reg_of, d, cand, gate_m)
     best = np.flatnonzero(score == score.max())
     offset = float(cand[best[np.argmin(np.abs(cand[best]))]])
     matched = None
