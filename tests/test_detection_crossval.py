@@ -168,3 +168,17 @@ def test_cli_trains_cross_validated_and_eval_shows_the_card(tmp_path, capsys):
     assert "model card: pooled held-out F1" in capsys.readouterr().out
     assert main(["detector", "train", "--data", logs[0], "--cv-folds", "1", "--out", str(out)]) == 2
     assert "--cv-folds must be 0 (off) or at least 2" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("flags,said", [
+    (["--obj-iou-ratio", "1.5"], "--obj-iou-ratio must be in [0, 1], got 1.5"),
+    (["--freeze-backbone", "5"], "--freeze-backbone applies to a pretrained backbone"),
+])
+def test_cli_refuses_training_settings_that_cannot_apply(tmp_path, capsys, flags, said):
+    from fieldeval.cli import main
+
+    log = str(ROOT / "sample_logs" / "zhou2021_E1.mcap")
+    assert main(["detector", "train", "--data", log, "--out", str(tmp_path / "m.pt"), *flags]) == 2
+    err = capsys.readouterr().err
+    assert said in err and "Traceback" not in err and not (tmp_path / "m.pt").exists()
+

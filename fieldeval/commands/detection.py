@@ -167,6 +167,11 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise FieldevalError(f"--val-fraction must be in [0, 1), got {args.val_fraction}")
     if args.cv_folds == 1 or args.cv_folds < 0:
         raise FieldevalError(f"--cv-folds must be 0 (off) or at least 2, got {args.cv_folds}")
+    if args.freeze_backbone and args.backbone == "fieldeval":
+        raise FieldevalError("--freeze-backbone applies to a pretrained backbone (--backbone efficientnet-lite0); "
+                             "the project's own backbone is started from --init instead")
+    if not 0.0 <= args.obj_iou_ratio <= 1.0:
+        raise FieldevalError(f"--obj-iou-ratio must be in [0, 1], got {args.obj_iou_ratio}")
     augment = augment_settings(args.augment)
     samples, classes = _load(args.data, _classes(args.classes), args.every)
     cfg = TrainConfig(input_size_px=args.input_size, epochs=args.epochs, minutes=args.minutes,
@@ -174,8 +179,6 @@ def cmd_train(args: argparse.Namespace) -> int:
                       threads=args.threads, patience_epochs=args.patience, init_from=args.init or "",
                       augment=augment, stride=args.stride, backbone=args.backbone,
                       freeze_backbone_epochs=args.freeze_backbone, obj_iou_ratio=args.obj_iou_ratio)
-    if not 0.0 <= args.obj_iou_ratio <= 1.0:
-        raise FieldevalError(f"--obj-iou-ratio must be in [0, 1], got {args.obj_iou_ratio}")
     domain = None if args.domain == "auto" else args.domain
     common = {"data_label": " ".join(args.data), "progress": not args.quiet, "domain": domain}
     if args.cv_folds:
