@@ -45,6 +45,24 @@ def test_frame_workers_give_the_outputs_of_one_process(faulty_log, tmp_path):
     assert same_bytes(tmp_path / "one", tmp_path / "two")
 
 
+def test_a_log_cut_in_the_middle_salvages_the_same_with_two_jobs(faulty_log, tmp_path):
+    """The faulty log (a stamp that jumps back, a cut JPEG, an oversized frame) cut at 60 %
+    of its bytes: with --salvage, -j 2 (frame workers, control beside detect) must recover
+    and judge exactly what one process does, up to the last surviving frame."""
+    cut = hostile.cut(faulty_log, tmp_path / "cut.mcap", fraction=0.6).path
+    with pytest.warns(UserWarning):
+        one = run_log(cut, tmp_path / "one", salvage=True)
+    with pytest.warns(UserWarning):
+        two = run_log(cut, tmp_path / "two", salvage=True, frame_workers=2)
+    assert one.metrics["data_quality"]["damage"]["damaged"] is True
+    frames = one.table("detect.frames")
+    with pytest.warns(UserWarning):
+        whole = run_log(faulty_log, tmp_path / "whole")
+    assert 0 < len(frames) < len(whole.table("detect.frames"))
+    assert same_bytes(tmp_path / "one", tmp_path / "two")
+    assert two.table("detect.frames")["frame_index"].max() == frames["frame_index"].max()
+
+
 def same_bytes(a, b) -> bool:
     """Every table file and metrics.json (less its wall-clock ``performance``) of two runs
     byte for byte (json.dumps of the parsed document: the file's own key order and numbers)."""

@@ -118,6 +118,24 @@ def test_the_vote_by_binary_search_equals_brute_force(seed):
     assert estimate_offset(reg_c, reg_row, sv_c, sv_row, gate_m=gate)["offset_m"] == pytest.approx(0.13, abs=0.003)
 
 
+def test_the_vote_at_its_edges_nan_centre_single_plant_and_no_pair_in_reach():
+    """A NaN registered centre finds no partner (as in the brute force); one plant each side
+    still gives its offset; a survey out of reach of every registered plant gives none."""
+    from fieldeval.evaluation import survey_offset as so
+
+    reg, row = np.array([np.nan, 2.0, 5.0]), np.array([0, 0, 0])
+    sv_c, sv_row = np.array([2.1, 5.1]), np.array([0, 0])
+    sv = {0: np.sort(sv_c)}
+    reg_of, d = so._pairs_within(reg, row, sv, so.WINDOW_M + 0.05)
+    assert 0 not in reg_of
+    cand = np.unique(d[np.abs(d) <= so.WINDOW_M])
+    np.testing.assert_array_equal(so._scores(reg_of, d, cand, 0.05), _plain_scores(reg, row, sv_c, sv_row, cand, 0.05))
+    one = estimate_offset(np.array([3.0]), np.array([1]), np.array([3.2]), np.array([1]), gate_m=0.05)
+    assert one["offset_m"] == pytest.approx(0.2) and one["n_matched"] == 1
+    far = estimate_offset(np.array([3.0]), np.array([1]), np.array([9.0]), np.array([1]), gate_m=0.05)
+    assert far["available"] is False and "within" in far["reason"]
+
+
 def test_edges_no_plants_one_plant_window_edge_other_row():
     one_c, one_r = np.array([2.5]), np.array([1])
     assert estimate_offset([], [], one_c, one_r, gate_m=GATE_M) == {"available": False, "reason": "no registered plants"}
