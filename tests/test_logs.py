@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import struct
+import threading
 import warnings
 from pathlib import Path
 
@@ -101,6 +102,37 @@ def test_all_formats_agree_with_each_other(logs):
         assert got["frames"] == ref[0]["frames"] and got["camera_info"] == ref[0]["camera_info"]
         assert sorted(msgs) == sorted(ref[1])
         assert [t for _, t in msgs] == sorted(t for _, t in msgs)
+
+
+@pytest.mark.parametrize("fmt", ["mcap", "ros2-sqlite3", "ros2-mcap", "ros1"])
+def test_two_threads_read_one_open_log_at_once(fmt, tmp_path):
+    """Stages side by side (``-j N``) read one open log from two threads at once. Each
+    thread's passes get what one thread alone reads, payload for payload: a file position
+    shared by the threads mixed chunks up (seen before the fix on every format, as
+    "chunk index points at something that is not this chunk" and rosbags' "Truncated record")."""
+    tiny = make_tiny_log(200)
+    path = {"mcap": lambda: write_mcap(tmp_path / "t.mcap", tiny), "ros1": lambda: write_rosbag1(tmp_path / "t.bag", tiny),
+            "ros2-sqlite3": lambda: write_rosbag2(tmp_path / "s", tiny, "sqlite3"),
+            "ros2-mcap": lambda: write_rosbag2(tmp_path / "m", tiny, "mcap")}[fmt]()
+    with open_log(path) as log:
+        def everything():
+            return [(topic, t, bytes(p)) for topic, t, p in log.raw_messages()]
+        alone = everything()
+        got: list = []
+
+        def passes() -> None:
+            for _ in range(10):
+                try:
+                    got.append(everything() == alone)
+                except FieldevalError as exc:
+                    got.append(str(exc))
+        threads = [threading.Thread(target=passes) for _ in range(2)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(120)
+    assert len(alone) == sum(tiny.counts.values())
+    assert got == [True] * 20
 
 
 def test_known_values_by_hand(logs):

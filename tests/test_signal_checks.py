@@ -29,6 +29,8 @@ from fieldeval.logs.reader import open_log
 from fieldeval.logs.roles import DEFAULT_TOPICS
 from fieldeval.logs.signals import increasing_run
 from fieldeval.logs.writer import header
+from fieldeval.stages.camera import camera
+from fieldeval.stages.detect import detect
 from fieldeval.stages.read import read
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -106,6 +108,12 @@ def _read(tiny, path: Path, cfg: dict = CFG) -> dict:
     write_mcap(path, tiny)
     with open_log(path) as log:
         return read.func(log, cfg)
+
+
+def _camera(tiny, path: Path) -> dict:
+    write_mcap(path, tiny)
+    with open_log(path) as log:
+        return camera.func(log, CFG)
 
 
 def _without(df: pd.DataFrame, rows) -> pd.DataFrame:
@@ -273,7 +281,7 @@ def test_unusable_camera_info_is_one_line(tmp_path, index, value, expect):
     e = _of(tiny, DEFAULT_TOPICS["camera_info"])[0]
     e.msg["k"][index] = value
     with pytest.raises(FieldevalError) as exc:
-        _read(tiny, tmp_path / "c.mcap")
+        _camera(tiny, tmp_path / "c.mcap")
     line = _one_line(exc)
     assert DEFAULT_TOPICS["camera_info"] in line and f"at log time {e.log_time_ns}" in line and expect in line
 
@@ -282,7 +290,7 @@ def test_camera_info_without_an_image_size(tmp_path):
     tiny = make_tiny_log(5)
     _of(tiny, DEFAULT_TOPICS["camera_info"])[0].msg["width"] = 0
     with pytest.raises(FieldevalError, match="width = 0, expected an image size > 0 px"):
-        _read(tiny, tmp_path / "c.mcap")
+        _camera(tiny, tmp_path / "c.mcap")
 
 
 def test_swapped_frame_stamps(tmp_path):
@@ -298,6 +306,14 @@ def test_swapped_frame_stamps(tmp_path):
         frames = list(images.iter_frames(log, check_stamps=True))
         assert [f.index for f in frames if f.stamp_problem] == [6]
         assert all(f.stamp_problem is None for f in images.iter_frames(log))   # off by default
+        # detect checks the stamps after its one pass: the frame is skipped all the same
+        cam = camera.func(log, CFG)
+        det = detect.func(cam, log, CFG)
+    frames = det["frames"].set_index("frame_index")
+    assert frames.loc[6, "status"] == "stamp_went_back" and frames.loc[6, "n_detections"] == 0
+    assert (frames.loc[6, "width_px"], frames.loc[6, "height_px"]) == (0, 0)
+    assert 6 not in set(det["detections"]["frame_index"]) and (frames.drop(index=6)["status"] == "ok").all()
+    assert frames["n_detections"].sum() == len(det["detections"]) > 0
 
 
 def test_sample_logs_drop_nothing():

@@ -90,7 +90,7 @@ def test_ready_stages_run_at_the_same_time():
         run(graph(threading.Barrier(2, timeout=0.2)), threads=1)
 
 
-GRAPH = [("read",), ("detect", "read"), ("localize", "detect", "read"), ("register", "localize"),
+GRAPH = [("camera",), ("read",), ("detect", "camera"), ("localize", "detect", "read", "camera"), ("register", "localize"),
          ("schedule", "register", "localize"), ("actuate", "schedule", "read", "localize"),
          ("footprint", "actuate", "read", "localize"), ("control", "read"), ("volume", "schedule"),
          ("deposition", "footprint", "read", "localize"),
@@ -105,10 +105,16 @@ def test_the_shipped_graph_is_the_one_tested_here():
 @pytest.mark.parametrize("threads", [2, 3])
 def test_no_stage_starts_before_its_inputs_end_and_outputs_are_those_of_one_thread(threads):
     """The shipped graph's shape with fake stages of uneven length: every stage starts after
-    all its inputs ended, control overlaps detect, and the outputs are one thread's, byte for byte."""
-    def graph(tr: Trace, wait_for_control: bool) -> list[Stage]:
-        control_ran = threading.Event()
-        body = {"detect": lambda: control_ran.wait(PATIENCE_S) if wait_for_control else None,
+    all its inputs ended, read and control overlap detect, and the outputs are one thread's,
+    byte for byte."""
+    def graph(tr: Trace, wait: bool) -> list[Stage]:
+        detect_began, control_ran = threading.Event(), threading.Event()
+
+        def detect() -> None:
+            detect_began.set()
+            if wait:
+                control_ran.wait(PATIENCE_S)
+        body = {"read": lambda: detect_began.wait(PATIENCE_S) if wait else None, "detect": detect,
                 "control": control_ran.set, "actuate": lambda: time.sleep(0.02)}
         return [tr.node(name, *inputs, body=body.get(name)) for name, *inputs in GRAPH]
 
@@ -119,6 +125,7 @@ def test_no_stage_starts_before_its_inputs_end_and_outputs_are_those_of_one_thre
         for dep in inputs:
             assert tr.spans[name][0] >= tr.spans[dep][1], f"{name} started before {dep} ended"
     assert tr.spans["control"][0] < tr.spans["detect"][1]            # beside detection, not after it
+    assert tr.spans["read"][1] > tr.spans["detect"][0]               # detect needs only the camera stage
     assert encoded(many) == encoded(one) and list(many.outputs) == list(one.outputs)
     assert many.keys == one.keys and list(many.seconds) == list(one.seconds)
 

@@ -99,7 +99,13 @@ def frame_stamp_problems(log: Log, topic: str | None = None,
     ts = array("q")
     for _, t, buf in log.raw_messages([topic]):
         ts.append(_frame_stamp_ns(log, topic, t, buf, compressed, info.serialization))
-    reason = stamp_reasons(log, as_array(ts, np.int64), [])
+    return stamp_problems(log, topic, as_array(ts, np.int64), checks)
+
+
+def stamp_problems(log: Log, topic: str, stamps_ns: np.ndarray, checks: SignalChecks | None = None) -> dict[int, str]:
+    """:func:`frame_stamp_problems` of the frames' capture stamps ``stamps_ns`` (log order),
+    for a caller that has read them already."""
+    reason = stamp_reasons(log, np.asarray(stamps_ns, np.int64), [])
     count_reasons(checks, topic, reason)
     return {int(i): REASONS[reason[i]] for i in np.flatnonzero(reason)}
 

@@ -7,6 +7,7 @@ and checking every one of them once when a log opens, is :mod:`.salvage`'s job."
 from __future__ import annotations
 
 import io
+import os
 import struct
 import zlib
 from dataclasses import dataclass, field
@@ -87,9 +88,29 @@ class UnitError(Exception):
     """A chunk that cannot be read; the message says why."""
 
 
+def read_at(f: IO[bytes], offset: int, n: int) -> bytes:
+    """Up to ``n`` bytes at ``offset`` (fewer at the end of the file). A positional read
+    (``os.pread``) that leaves the file position alone, so that several threads can read
+    one open log at once; file objects without a descriptor (``io.BytesIO``) seek."""
+    try:
+        fd = f.fileno() if hasattr(os, "pread") else -1
+    except (AttributeError, OSError):
+        fd = -1
+    if fd < 0:
+        f.seek(offset)
+        return f.read(n)
+    parts, got = [], 0
+    while got < n:
+        part = os.pread(fd, n - got, offset + got)
+        if not part:
+            break
+        parts.append(part)
+        got += len(part)
+    return parts[0] if len(parts) == 1 else b"".join(parts)
+
+
 def read_exact(f: IO[bytes], offset: int, n: int) -> bytes:
-    f.seek(offset)
-    data = f.read(n)
+    data = read_at(f, offset, n)
     if len(data) != n:
         raise UnitError(f"file ends at byte {offset + len(data)}, {n - len(data)} bytes short")
     return data

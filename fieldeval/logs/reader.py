@@ -6,7 +6,7 @@ damaged log then raises one :class:`FieldevalError` line (what is lost, what sur
 to go on) unless ``salvage=True``: MCAP files are indexed (``mcap_index.py``) and read
 chunk by chunk (``salvage.py``), so a damaged chunk or a cut-off file loses only the
 messages it holds, with one :class:`LogDamageWarning`, and ``log.damage_report()`` says
-exactly what was lost (``damage.py``). Bags go through ``rosbags.highlevel.AnyReader``
+exactly what was lost (``damage.py``). Bags go through ``rosbags.highlevel.AnyReader`` (``bags.py``)
 with fieldeval's typestore (for the custom ``fieldeval_msgs/msg/ValveCommand``); rosbags
 cannot skip damage, so a damaged bag raises, naming the last log time read.
 
@@ -308,122 +308,6 @@ class McapLog(Log):
             self._file = None
 
 
-# --------------------------------------------------------------------------------------
-# ROS 2 bag folders and ROS 1 bags (rosbags)
-
-
-class RosbagsLog(Log):
-    def __init__(self, path: Path, fmt: str):
-        from rosbags.highlevel import AnyReader
-
-        from .msgdefs import typestore
-
-        self.path = path
-        self.format = fmt
-        self.size_bytes = (sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
-                           if path.is_dir() else path.stat().st_size)
-        self._ser = "ros1" if fmt == "ros1-bag" else "cdr"
-        self._fallback = typestore(2)
-        try:
-            self._reader = AnyReader([path], default_typestore=self._fallback)
-            self._reader.open()
-        except Exception as exc:
-            raise FieldevalError(f"log {path}: not a readable {fmt} ({_one_line(exc)}); if it is damaged: "
-                                 "fieldeval's --salvage reads damaged MCAP files only") from None
-        try:
-            self._index_topics()
-        except Exception as exc:     # e.g. a damaged metadata.yaml with wrong value types
-            self.close()
-            raise FieldevalError(f"log {path}: not a readable {fmt} ({_one_line(exc)})") from None
-        try:
-            self._verify()
-        except BaseException:
-            self.close()
-            raise
-
-    def _verify(self) -> None:
-        """Read every message once (not decoded), up front: rosbags cannot skip damage, so a
-        bag that fails part-way stops here, before any stage runs, naming the last log time
-        read; its index's message counts must match what is there."""
-        counts: dict[str, int] = {}
-        try:
-            for topic, _, _ in self.raw_messages():
-                counts[topic] = counts.get(topic, 0) + 1
-        except FieldevalError as exc:
-            raise FieldevalError(f"{self.path.name}: damaged log: {self.format} {exc}; fieldeval's --salvage reads "
-                                 "damaged MCAP files only (convert the readable part of the bag to MCAP)") from None
-        bad = [t for t, info in self._topics.items() if counts.get(t, 0) != info.message_count]
-        if bad:
-            t = bad[0]
-            raise FieldevalError(f"{self.path.name}: damaged log: {self.format} {self.path}: topic {t} holds "
-                                 f"{counts.get(t, 0)} messages, its index says {self._topics[t].message_count}; "
-                                 "fieldeval's --salvage reads damaged MCAP files only")
-
-    def _index_topics(self) -> None:
-        ar = self._reader
-        self._conns: dict[str, list] = {}
-        for c in ar.connections:
-            self._conns.setdefault(c.topic, []).append(c)
-        self._topics = {}
-        for topic in sorted(self._conns):
-            conns = self._conns[topic]
-            names = []
-            for c in conns:
-                if normalize_msgtype(c.msgtype) not in names:
-                    names.append(normalize_msgtype(c.msgtype))
-            count = sum(int(c.msgcount) for c in conns)
-            self._topics[topic] = TopicInfo(topic, " | ".join(names), count, self._ser)
-        count = sum(i.message_count for i in self._topics.values())
-        self.start_ns = int(ar.start_time) if count else None
-        self.end_ns = int(ar.end_time) - 1 if count else None   # rosbags: last time + 1
-
-    def topics(self):
-        return self._topics
-
-    def raw_messages(self, topics=None, start_ns=None, end_ns=None):
-        topics = self._check_topics(topics)
-        if self._reader is None:
-            raise FieldevalError(f"log {self.path} is closed")
-        conns = [c for t in (topics if topics is not None else self._conns) for c in self._conns[t]]
-        if not conns:
-            return
-        stop = None if end_ns is None else end_ns + 1
-        last = None
-        it = self._reader.messages(connections=conns, start=start_ns, stop=stop)
-        while True:
-            try:
-                conn, t, raw = next(it)
-            except StopIteration:
-                return
-            except Exception as exc:
-                after = f"after log time {last} ({iso_ns(last)})" if last is not None else "at its first message"
-                raise FieldevalError(f"log {self.path}: unreadable {after}: {_one_line(exc)}") from None
-            last = t
-            yield conn.topic, t, raw
-
-    def decode(self, topic, payload, log_time_ns):
-        msgtype = self._conns[topic][0].msgtype
-        try:
-            if msgtype in self._reader.typestore.fielddefs:
-                return self._reader.deserialize(payload, msgtype)
-            if self._ser == "cdr":      # a bag with partial embedded definitions
-                return self._fallback.deserialize_cdr(payload, msgtype)
-            return self._reader.deserialize(payload, msgtype)
-        except Exception as exc:
-            raise self._decode_error(topic, log_time_ns, exc) from None
-
-    def field_definitions(self, topic: str) -> dict[str, Any]:
-        from .msgdefs import typestore
-
-        own = self._reader.typestore.fielddefs if self._reader is not None else {}   # the bag's own definitions
-        return {**typestore(1 if self.format == "ros1-bag" else 2).fielddefs, **own}
-
-    def close(self):
-        if self._reader is not None:
-            self._reader.close()
-            self._reader = None
-
-
 def _one_line(exc: BaseException) -> str:
     text = str(exc).strip()
     return f"{type(exc).__name__}: {text.splitlines()[0]}" if text else type(exc).__name__
@@ -495,4 +379,6 @@ def open_log(path: str | Path, salvage: bool = False) -> Log:
     fmt, p = detect_format(path)
     if fmt == "mcap":
         return McapLog(p, salvage=salvage)
+    from .bags import RosbagsLog
+
     return RosbagsLog(p, fmt)

@@ -44,6 +44,7 @@ from .mcap_index import (
     Unit,
     UnitError,
     chunk_head,
+    read_at,
     read_exact,
 )
 
@@ -259,12 +260,11 @@ def unit_content(data: memoryview, partial: bool = False) -> UnitContent:
 def partial_unit_records(f: IO[bytes], offset: int, size: int) -> memoryview:
     """Best effort: the records of a damaged or cut-off chunk at ``offset`` as far as they
     decompress (no CRC check: only for counting and for schema / channel records)."""
-    f.seek(offset)
-    head = f.read(9)
+    head = read_at(f, offset, 9)
     if len(head) < 9:
         return memoryview(b"")
     op, length = REC.unpack(head)
-    raw = f.read(min(length, max(0, size - offset - 9)))
+    raw = read_at(f, offset + 9, min(length, max(0, size - offset - 9)))
     if op != OP_CHUNK:
         return memoryview(raw) if op == OP_MESSAGE else memoryview(b"")
     try:

@@ -4,6 +4,7 @@
 """
 
 from .actuate import actuate
+from .camera import camera
 from .control import control
 from .deposition import deposition
 from .detect import detect
@@ -15,4 +16,4 @@ from .register import register
 from .schedule import schedule
 from .volume import volume
 
-STAGES = [read, detect, localize, register, schedule, actuate, footprint, control, volume, deposition, evaluate]
+STAGES = [camera, read, detect, localize, register, schedule, actuate, footprint, control, volume, deposition, evaluate]

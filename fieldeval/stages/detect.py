@@ -100,10 +100,6 @@ def make_detector(params: Detect, scale: float = 1.0, to_ground: ToGround | None
                          "(available: 'exg-otsu', 'exg-improved', 'cnn', and 'recorded' in fieldeval run)")
 
 
-def _camera_info(read: dict | None) -> dict | None:
-    return (read or {}).get("camera_info")
-
-
 #: What the stage returns (checked by the runner: fieldeval.stages.graph.Table).
 OUTPUTS: dict[str, Output] = {
     "detections": Table({"frame_index": "int64", "stamp_ns": "int64", "x_min_px": "float64",
@@ -134,7 +130,7 @@ class FrameDetector:
         none = np.zeros((0, 5))
         head = (frame.index, frame.stamp_ns, frame.log_time_ns)
         if frame.stamp_problem:   # counted in data_quality.frames.skipped and signal_checks
-            return (*head, 0, 0, frame.stamp_problem), none, None
+            return self.skipped(head, frame.stamp_problem), none, None
         size = frame_size(frame)
         if size is not None and is_oversized(size):
             return (*head, size[0], size[1], "oversized"), none, None
@@ -154,6 +150,11 @@ class FrameDetector:
         width, height = size or (w * reduction, h * reduction)   # the full-size header, not the reduced decode
         return (*head, width, height, "ok"), full, img
 
+    @staticmethod
+    def skipped(row: tuple, reason: str) -> FrameRow:
+        """The row of a frame skipped for an unusable stamp: ``reason``, no size."""
+        return (*row[:3], 0, 0, reason)
+
     def watched(self, frame) -> tuple[FrameRow, np.ndarray, bool | None]:
         """``(row, boxes, green)``: :meth:`__call__` with, for a sim-only CNN, ExG's verdict on
         whether the frame shows vegetation (:class:`~fieldeval.detection.detectors.DomainWatch`);
@@ -166,8 +167,8 @@ class FrameDetector:
         return row, boxes, has_vegetation(img)
 
 
-@stage(version=5, sections=("topics", "rig", "localize", "detect"), outputs=OUTPUTS)
-def detect(read, log, cfg: Pipeline) -> dict:
+@stage(version=6, sections=("topics", "rig", "localize", "detect"), outputs=OUTPUTS)
+def detect(camera: dict, log, cfg: Pipeline) -> dict:
     """Detect plants in every frame. Outputs ``frames`` (one row per frame with its status:
     ``ok``, ``undecodable`` or ``oversized``, see :data:`FRAME_STATUSES`) and ``detections``
     (boxes in full-resolution pixels). Each frame is decoded at the reduction its own header
@@ -184,18 +185,22 @@ def detect(read, log, cfg: Pipeline) -> dict:
 
         out = recorded_detect(log, cfg.topics.to_dict(), images.iter_frames(log, topic, check_stamps=True))
         if cfg.rig.camera_matrix is None:
-            check_frame_size(log, cfg.topics.camera_info, topic, _camera_info(read), out["frames"])
+            check_frame_size(log, cfg.topics.camera_info, topic, camera.get("camera_info"), out["frames"])
         return out
-    frame_rows, det_rows = [], []
     total = log.topics()[topic].message_count
-    frames = images.iter_frames(log, topic, check_stamps=True)
+    # one pass over the frames: their stamps are checked afterwards, and a frame whose stamp is
+    # unusable is then skipped (its boxes dropped) as if it had been skipped before detection
+    results = list(tqdm(detect_frames(images.iter_frames(log, topic), FrameDetector(cfg, camera.get("camera_info"))),
+                        total=total, unit="frame", desc="detect", leave=False, disable=not sys.stderr.isatty()))
+    problems = images.stamp_problems(log, topic, np.array([row[1] for row, _, _ in results], np.int64))
+    for k, reason in problems.items():   # counted in data_quality.frames.skipped and signal_checks
+        results[k] = (FrameDetector.skipped(results[k][0], reason), np.zeros((0, 5)), None)
     watch = None      # a sim-only CNN meeting real photos: one warning line (detection.detectors.DomainWatch)
     if cfg.detect.detector == "cnn" and cfg.detect.model:
         from ..detection.detectors import DomainWatch
         watch = DomainWatch.of_model(cfg.detect.model, f"log {log.path}")
-    results = detect_frames(frames, FrameDetector(cfg, _camera_info(read)))
-    for row, boxes, green in tqdm(results, total=total, unit="frame", desc="detect", leave=False,
-                                  disable=not sys.stderr.isatty()):
+    frame_rows, det_rows = [], []
+    for row, boxes, green in results:
         frame_rows.append((*row, len(boxes)))
         if watch is not None and green is not None:
             watch.count(green, len(boxes))
@@ -210,7 +215,7 @@ def detect(read, log, cfg: Pipeline) -> dict:
                                                  "x_max_px", "y_max_px", "score"])
     detections = detections.astype({"frame_index": "int64", "stamp_ns": "int64"})
     if cfg.rig.camera_matrix is None:
-        check_frame_size(log, cfg.topics.camera_info, topic, _camera_info(read), frames_df)
+        check_frame_size(log, cfg.topics.camera_info, topic, camera.get("camera_info"), frames_df)
     return {"frames": frames_df, "detections": detections}
 
 

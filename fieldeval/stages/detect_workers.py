@@ -42,8 +42,18 @@ def frame_workers(n: int) -> Iterator[None]:
         _WORKERS.reset(token)
 
 
+def one_opencv_thread() -> None:
+    """One OpenCV thread in this process, which is one of several worker processes (frames or
+    logs) sharing the cores: OpenCV's own pool of one thread per core would oversubscribe them
+    (on one 4x log with both cores free it gained no wall time and cost a quarter more CPU)."""
+    import cv2
+
+    cv2.setNumThreads(1)
+
+
 def _init(body) -> None:
     global _body
+    one_opencv_thread()
     _body = body
 
 

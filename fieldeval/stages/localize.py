@@ -145,14 +145,14 @@ OUTPUTS: dict[str, Output] = {
 }
 
 
-@stage(version=3, sections=("rig", "localize", "detect", "schedule"), outputs=OUTPUTS)
-def localize(detect: dict, read: dict, cfg: Pipeline) -> dict:
+@stage(version=4, sections=("rig", "localize", "detect", "schedule"), outputs=OUTPUTS)
+def localize(detect: dict, read: dict, camera: dict, cfg: Pipeline) -> dict:
     """Ground boxes of the detections in frames inside the encoder span (vehicle frame
     relative to the boom, and odometry frame ``s``), the odometry table ``s(t)``, the span
     in which the boom pose is known (``span``) and the camera's image size and ground view
     (``camera``)."""
     odo = odometry(read["travel"])
-    K, width, height = camera_intrinsics(cfg, read.get("camera_info"))
+    K, width, height = camera_intrinsics(cfg, camera.get("camera_info"))
     det = detect["detections"]
     ground = boxes_to_vehicle_frame(det, cfg, K)
     border = cfg.detect.ignore_border_px

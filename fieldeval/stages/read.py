@@ -1,4 +1,4 @@
-"""read: the small, typed signal tables of a log (everything but the camera frames)."""
+"""read: the small, typed signal tables of a log (everything but the camera frames and CameraInfo)."""
 
 from __future__ import annotations
 
@@ -81,13 +81,13 @@ OUTPUTS: dict[str, Output] = {
     "roles_found": Record(),
     "signal_checks": Record(),
     "damage": Record(),
-    "camera_info": Record(optional=True),
 }
 
 
-@stage(version=3, sections=("topics", "rig", "survey"), outputs=OUTPUTS)
+@stage(version=4, sections=("topics", "rig", "survey"), outputs=OUTPUTS)
 def read(log, cfg: Pipeline) -> dict:
-    """Read the travel, pressure, pump, recorded valve commands, camera info and ground truth.
+    """Read the travel, pressure, pump, recorded valve commands and ground truth (the camera
+    info is the stage :mod:`.camera`).
 
     Required roles: wheels, read as ``travel`` (t_ns, s_m: along-track distance since the
     first sample) by the adapter its binding names (fieldeval.logs.bindings, .adapters).
@@ -123,8 +123,6 @@ def read(log, cfg: Pipeline) -> dict:
         if present.get(role):
             out[role] = reader(log, topics[role])
     out.update(survey_tables(cfg, {r: topics[r] for r in ("gt_plants", "gt_stains") if r in out}))
-    if present.get("camera_info"):
-        out["camera_info"] = signals.read_camera_info(log, topics["camera_info"])
     if present.get("frames"):
         images.frame_stamp_problems(log, topics["frames"], checks=checks)
     if "valves" in out:
