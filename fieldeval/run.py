@@ -10,11 +10,13 @@ input hashes, package versions), and ``tables/<stage>.<table>.parquet``.
 
 from __future__ import annotations
 
+import contextlib
 import platform
 import sys
 import time
 import warnings
 from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from importlib import metadata as importlib_metadata
 from pathlib import Path
@@ -29,7 +31,7 @@ from .evaluation.survey_offset import disagreement
 from .io import file_sha256, to_jsonable, write_json, write_parquet
 from .logs.bindings import check_bindings
 from .logs.detections import detections_topic
-from .logs.reader import open_log
+from .logs.reader import detect_format, open_log
 from .metrics import METRICS_SCHEMA_ID, not_clean, validate_metrics
 from .outputs import output_cache_folder, replace_folder
 from .pipeline import run_stages
@@ -114,7 +116,10 @@ def run_log(log_path: str | Path, out_dir: str | Path, *, pipeline: str | None =
     out_dir = Path(out_dir)
     cache = output_cache_folder(out_dir, cache_dir)  # OUT checked first: one line, before the replay
     t_start = time.perf_counter()
-    with open_log(log_path, salvage=salvage) as log:
+    detect_format(log_path)      # a regular file or bag folder (a FIFO would block the hashing), then
+    with ThreadPoolExecutor(max_workers=1) as hashing, contextlib.ExitStack() as stack:
+        log_sha_soon = hashing.submit(file_sha256, log_path)   # beside the check at open (hashlib lets go of the GIL)
+        log = stack.enter_context(open_log(log_path, salvage=salvage))
         pipe_path = pipeline_for_log(log, pipeline)
         cfg = load_pipeline(pipe_path, overrides)
         with detect_workers.frame_workers(frame_workers):
@@ -123,7 +128,7 @@ def run_log(log_path: str | Path, out_dir: str | Path, *, pipeline: str | None =
             check_bindings(log, cfg.topics.to_dict(), cfg.rig.n_nozzles)   # before any stage, cached or not
             if cfg.detect.detector == "recorded":                      # the robot's own boxes: topic, type, layout
                 detections_topic(log, cfg.topics.to_dict())
-            log_sha = file_sha256(log_path)
+            log_sha = log_sha_soon.result()
             result = run_stages(STAGES, log=log, log_key=log_sha, cfg=cfg, cache_dir=cache, progress=progress,
                                 threads=frame_workers)
         log_format = log.format

@@ -87,6 +87,25 @@ def test_every_format_reads_the_written_values_exactly(which, logs, tiny):
     assert got["camera_info"] == tiny.camera_info
 
 
+def assert_log_times_are_those_read(log) -> None:
+    """``log.log_times`` (MCAP: recorded per chunk when the log opened) against the log
+    times of the messages that reading yields, topic by topic."""
+    read: dict[str, list[int]] = {t: [] for t in log.topics()}
+    for topic, t, _ in log.raw_messages():
+        read[topic].append(t)
+    got = log.log_times(list(read))
+    assert {t: v.tolist() for t, v in got.items()} == {t: sorted(v) for t, v in read.items()}
+    assert all(v.dtype == np.int64 for v in got.values())
+    assert log.log_times([]) == {}
+
+
+@pytest.mark.parametrize("which", FORMAT_IDS)
+def test_log_times_without_reading_the_messages(which, logs):
+    with open_log(logs[which][0]) as log:
+        assert_log_times_are_those_read(log)
+        assert len(log.log_times(["/camera/image/compressed"])["/camera/image/compressed"]) == 20
+
+
 def test_all_formats_agree_with_each_other(logs):
     """Identical reads, format against format (not only against the truth)."""
     ref = None
@@ -329,6 +348,7 @@ def test_flipped_byte_in_a_chunk_is_skipped_with_exact_count(damaged_src, tmp_pa
         warnings.simplefilter("always")
         with open_log(bad, salvage=True) as log:
             n = sum(1 for _ in log.raw_messages())
+            assert_log_times_are_those_read(log)
             press = signals.read_pressure(log)
             damage = log.damage
             report = log.damage_report()
@@ -374,6 +394,7 @@ def test_truncated_file_keeps_every_complete_chunk(damaged_src, tmp_path, fracti
     with log:
         times = [t for _, t, _ in log.raw_messages()]
         assert sum(i.message_count for i in log.topics().values()) == len(times)
+        assert_log_times_are_those_read(log)
         frames = [(f.stamp_ns, f.data) for f in images.iter_frames(log)] if "/camera/image/compressed" in log.topics() else []
     assert sorted(times) == sorted(ref) and times == sorted(times) and len(times) > 0
     assert frames == [(s, d) for s, _, _, d in tiny.frames[:len(frames)]]

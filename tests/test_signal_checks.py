@@ -300,7 +300,7 @@ def test_swapped_frame_stamps(tmp_path):
     _restamp(ev[5], b)
     _restamp(ev[6], a)
     out = _read(tiny, tmp_path / "f.mcap")
-    assert out["signal_checks"] == {FRAMES: {"stamp_went_back": 1}}
+    assert out["signal_checks"] == {}                  # the frames' stamps are detect's
     with open_log(tmp_path / "f.mcap") as log:
         assert images.frame_stamp_problems(log) == {6: "stamp_went_back"}
         frames = list(images.iter_frames(log, check_stamps=True))
@@ -314,6 +314,7 @@ def test_swapped_frame_stamps(tmp_path):
     assert (frames.loc[6, "width_px"], frames.loc[6, "height_px"]) == (0, 0)
     assert 6 not in set(det["detections"]["frame_index"]) and (frames.drop(index=6)["status"] == "ok").all()
     assert frames["n_detections"].sum() == len(det["detections"]) > 0
+    assert det["signal_checks"] == {FRAMES: {"stamp_went_back": 1}}
 
 
 def test_sample_logs_drop_nothing():

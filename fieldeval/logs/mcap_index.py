@@ -10,6 +10,7 @@ import io
 import os
 import struct
 import zlib
+from array import array
 from dataclasses import dataclass, field
 from typing import IO
 
@@ -44,6 +45,7 @@ class Unit:
     is_chunk: bool = True
     message_index_offsets: dict[int, int] = field(default_factory=dict)
     channel_counts: dict[int, int] | None = None   # channel id -> messages, when known
+    log_times: dict[int, array] | None = None      # channel id -> log times of its messages (verify)
 
 
 @dataclass(frozen=True)

@@ -24,10 +24,13 @@ import io
 import os
 import stat
 import warnings
+from array import array
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
+
+import numpy as np
 
 from ..errors import FieldevalError
 from .damage import damage_report_of, describe_damage, empty_damage_report, iso_ns, short_reason, stop_message
@@ -99,6 +102,15 @@ class Log:
         """rosbags' field definitions of ``topic``'s type and the types it uses, as the log defines
         them (MCAP schema, bag connection record) over the standard ROS types."""
         raise NotImplementedError
+
+    def log_times(self, topics: Iterable[str]) -> dict[str, np.ndarray]:
+        """Sorted log times (int64 ns) of every message of each of ``topics``, payloads not read."""
+        topics = self._check_topics(topics) or []
+        times: dict[str, array] = {t: array("q") for t in topics}
+        for topic, t, _ in self.raw_messages(topics) if topics else ():
+            times[topic].append(t)
+        return {t: np.sort(np.frombuffer(times[t], np.int64)) if len(times[t]) else np.zeros(0, np.int64)
+                for t in topics}
 
     def messages(self, topics: Iterable[str] | None = None, start_ns: int | None = None,
                  end_ns: int | None = None) -> Iterator[tuple[str, int, Any]]:
@@ -246,6 +258,18 @@ class McapLog(Log):
         if self._file is None:
             raise FieldevalError(f"log {self.path} is closed")
         return self._file
+
+    def log_times(self, topics):
+        """From the log times that the check at open recorded per chunk (no chunk is read again)."""
+        topics = self._check_topics(topics) or []
+        self._open_file()
+        out = {}
+        for topic in topics:
+            cids = self._topic_channels[topic]
+            parts = [np.frombuffer(u.log_times[c], np.int64) for u in self._index.units
+                     for c in cids if u.log_times and c in u.log_times]
+            out[topic] = np.sort(np.concatenate(parts)) if parts else np.zeros(0, np.int64)
+        return out
 
     def raw_messages(self, topics=None, start_ns=None, end_ns=None):
         topics = self._check_topics(topics)

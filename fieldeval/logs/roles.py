@@ -7,7 +7,6 @@ the defaults. The typed readers of the roles live in :mod:`.images` (frames), :m
 
 from __future__ import annotations
 
-from array import array
 from collections.abc import Mapping
 from typing import Any
 
@@ -107,20 +106,16 @@ def checked_topic(log: Log, topic: str | None, role: str) -> str:
 
 
 def topic_stats(log: Log, topics: list[str] | None = None) -> pd.DataFrame:
-    """Per topic, from one streaming pass over log times (payloads not decoded): count,
+    """Per topic, from the log times of its messages (:meth:`Log.log_times`, payloads not read): count,
     first_ns, last_ns (nullable Int64: <NA> for a topic without messages), rate_hz
     (1 / median period), gaps (periods longer than 3x the median), longest_gap_s (longest
     period; NaN with fewer than two messages). Rows in topic-name order (or as given)."""
     known = log.topics()
     names = sorted(known) if topics is None else list(topics)
-    times: dict[str, array] = {t: array("q") for t in names}
-    if names:
-        for topic, t, _ in log.raw_messages(names):
-            times[topic].append(t)
+    times = log.log_times(names)
     rows = []
     for topic in names:
-        ts = np.frombuffer(times[topic], dtype=np.int64) if len(times[topic]) else np.zeros(0, np.int64)
-        ts = np.sort(ts)
+        ts = times[topic]
         d = np.diff(ts)
         med = float(np.median(d)) if d.size else float("nan")
         rate = 1e9 / med if d.size and med > 0 else float("nan")

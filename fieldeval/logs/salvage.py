@@ -23,6 +23,7 @@ import heapq
 import io
 import struct
 import zlib
+from array import array
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import IO
@@ -204,10 +205,11 @@ def iter_messages(f: IO[bytes], units: Iterable[Unit], channel_ids: set[int] | N
 
 @dataclass
 class UnitContent:
-    """What a unit's records hold: messages per channel, their log-time span, and the
-    schema / channel records found among them."""
+    """What a unit's records hold: messages per channel and their log times, the log-time
+    span, and the schema / channel records found among them."""
 
     counts: dict[int, int] = field(default_factory=dict)
+    times: dict[int, array] = field(default_factory=dict)   # channel id -> log times, record order
     start_ns: int | None = None
     end_ns: int | None = None
     schemas: list[Schema] = field(default_factory=list)
@@ -220,7 +222,7 @@ def unit_content(data: memoryview, partial: bool = False) -> UnitContent:
     cut-off record (``complete`` False) instead of raising UnitError."""
     out = UnitContent()
     pos, n = 0, len(data)
-    counts = out.counts
+    times = out.times
     lo, hi = None, None
     unpack_rec, unpack_msg = REC.unpack_from, MSG.unpack_from
     try:
@@ -235,7 +237,9 @@ def unit_content(data: memoryview, partial: bool = False) -> UnitContent:
                 if length < MSG.size:
                     raise UnitError(f"message record at byte {pos} of the chunk is too short")
                 cid, _, t, _ = unpack_msg(data, pos + 9)
-                counts[cid] = counts.get(cid, 0) + 1
+                if cid not in times:
+                    times[cid] = array("q")
+                times[cid].append(t)
                 lo = t if lo is None or t < lo else lo
                 hi = t if hi is None or t > hi else hi
             elif op in (OP_CHANNEL, OP_SCHEMA):
@@ -253,6 +257,7 @@ def unit_content(data: memoryview, partial: bool = False) -> UnitContent:
         if not partial:
             raise
         out.complete = False
+    out.counts.update((cid, len(ts)) for cid, ts in times.items())
     out.start_ns, out.end_ns = lo, hi
     return out
 
@@ -317,7 +322,7 @@ def verify(f: IO[bytes], index: McapIndex, size: int) -> None:
             index.schemas.setdefault(rec.id, rec)
         for rec in content.channels:
             index.channels.setdefault(rec.id, rec)
-        unit.channel_counts = content.counts
+        unit.channel_counts, unit.log_times = content.counts, content.times
         if content.counts:
             unit.start_ns, unit.end_ns = content.start_ns, content.end_ns
             good.append(unit)

@@ -108,7 +108,15 @@ OUTPUTS: dict[str, Output] = {
     "frames": Table({"frame_index": "int64", "stamp_ns": "int64", "log_time_ns": "int64", "width_px": "int64",
                      "height_px": "int64", "status": "str", "n_detections": "int64"}),
     "recorded": Record(optional=True),   # detector = "recorded": topic, layout, match counts (detection.recorded)
+    "signal_checks": Record(),           # {frames topic: {reason: frames}} of unusable capture stamps
 }
+
+
+def stamp_checks(topic: str, frames: pd.DataFrame) -> dict:
+    """``{topic: {reason: count}}`` of the frames skipped for an unusable capture stamp (the
+    read stage's ``signal_checks`` for the other signals); empty when there are none."""
+    counts = frames["status"][frames["status"].isin(signals.REASONS[1:])].value_counts()
+    return {topic: {str(r): int(n) for r, n in sorted(counts.items())}} if len(counts) else {}
 
 
 #: Row of the ``frames`` table without ``n_detections``: index, stamps, size, status.
@@ -167,7 +175,7 @@ class FrameDetector:
         return row, boxes, has_vegetation(img)
 
 
-@stage(version=6, sections=("topics", "rig", "localize", "detect"), outputs=OUTPUTS)
+@stage(version=7, sections=("topics", "rig", "localize", "detect"), outputs=OUTPUTS)
 def detect(camera: dict, log, cfg: Pipeline) -> dict:
     """Detect plants in every frame. Outputs ``frames`` (one row per frame with its status:
     ``ok``, ``undecodable`` or ``oversized``, see :data:`FRAME_STATUSES`) and ``detections``
@@ -186,7 +194,7 @@ def detect(camera: dict, log, cfg: Pipeline) -> dict:
         out = recorded_detect(log, cfg.topics.to_dict(), images.iter_frames(log, topic, check_stamps=True))
         if cfg.rig.camera_matrix is None:
             check_frame_size(log, cfg.topics.camera_info, topic, camera.get("camera_info"), out["frames"])
-        return out
+        return {**out, "signal_checks": stamp_checks(topic, out["frames"])}
     total = log.topics()[topic].message_count
     # one pass over the frames: their stamps are checked afterwards, and a frame whose stamp is
     # unusable is then skipped (its boxes dropped) as if it had been skipped before detection
@@ -216,7 +224,7 @@ def detect(camera: dict, log, cfg: Pipeline) -> dict:
     detections = detections.astype({"frame_index": "int64", "stamp_ns": "int64"})
     if cfg.rig.camera_matrix is None:
         check_frame_size(log, cfg.topics.camera_info, topic, camera.get("camera_info"), frames_df)
-    return {"frames": frames_df, "detections": detections}
+    return {"frames": frames_df, "detections": detections, "signal_checks": stamp_checks(topic, frames_df)}
 
 
 def check_frame_size(log, info_topic: str, topic: str, camera_info: dict | None, frames: pd.DataFrame) -> None:

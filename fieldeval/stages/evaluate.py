@@ -193,7 +193,7 @@ def data_quality(read: dict, detect: dict, localize: dict, register: dict, sched
         "pose_span_ns": [localize["span"]["start_ns"], localize["span"]["end_ns"]],
         "commands": {**schedule["summary"], **actuate["summary"]},
         "damage": read.get("damage", {"damaged": False}),
-        "signal_checks": read.get("signal_checks", {}),
+        "signal_checks": dict(sorted({**read.get("signal_checks", {}), **detect.get("signal_checks", {})}.items())),
         **({"recorded_detections": detect["recorded"]} if "recorded" in detect else {}),   # detector = "recorded"
     }
 
@@ -209,7 +209,7 @@ OUTPUTS: dict[str, Output] = {
 }
 
 
-@stage(version=4, sections=("pipeline", "rig", "schedule", "actuate", "evaluate", "survey"), outputs=OUTPUTS)
+@stage(version=5, sections=("pipeline", "rig", "schedule", "actuate", "evaluate", "survey"), outputs=OUTPUTS)
 def evaluate(read: dict, detect: dict, localize: dict, register: dict, schedule: dict, actuate: dict,
              footprint: dict, control: dict, volume: dict, deposition: dict, cfg: Pipeline) -> dict:
     """``metrics`` (the deterministic part of metrics.json) and ``plant_deviations``."""

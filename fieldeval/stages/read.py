@@ -9,7 +9,7 @@ import pandas as pd
 
 from ..errors import FieldevalError
 from ..io import file_sha256
-from ..logs import adapters, bindings, images, roles, signals
+from ..logs import adapters, bindings, roles, signals
 from ..logs.ground_truth import read_gt_boxes, read_gt_plants, read_gt_stains
 from ..logs.survey import read_survey
 from ..sections import Pipeline
@@ -96,9 +96,9 @@ def read(log, cfg: Pipeline) -> dict:
     absent (an empty stains topic is no survey saying that nothing was sprayed). Samples the
     readers drop (non-finite or implausible values, stamps outside the log or not increasing;
     see fieldeval.logs.signals) are counted in
-    ``signal_checks`` = ``{topic: {reason: count}}``, frames with an unusable capture stamp
-    included; empty when nothing was dropped. The recorded valve commands must carry one
-    state per nozzle of ``[rig].nozzle_x_m``.
+    ``signal_checks`` = ``{topic: {reason: count}}`` (the frames' stamps are checked by the
+    detect stage, in its own ``signal_checks``); empty when nothing was dropped. The recorded
+    valve commands must carry one state per nozzle of ``[rig].nozzle_x_m``.
     """
     topics = cfg.topics.to_dict()
     held = log.topics()
@@ -123,8 +123,6 @@ def read(log, cfg: Pipeline) -> dict:
         if present.get(role):
             out[role] = reader(log, topics[role])
     out.update(survey_tables(cfg, {r: topics[r] for r in ("gt_plants", "gt_stains") if r in out}))
-    if present.get("frames"):
-        images.frame_stamp_problems(log, topics["frames"], checks=checks)
     if "valves" in out:
         out["recorded_intervals"] = valve_intervals(out["valves"], cfg.rig.n_nozzles, int(log.end_ns or 0))
     stats_topics = {t for t in present.values() if t} | ({*bound["valves"].topics} if present.get("valves") else set())
