@@ -110,9 +110,16 @@ def _read_index(folder: Path, stage_name: str, key: str) -> dict[str, dict]:
 
 
 def _load(folder: Path, stage_name: str, key: str) -> Outputs | None:
-    """A verified cache entry: None when there is none; ``CacheEntryDamaged`` when the folder
-    exists but its index is missing or garbled, or a file is missing, unreadable, differs
-    from the sha256 recorded when it was written, or fails to decode."""
+    """The outputs of a verified cache entry (:func:`_load_entry`), None when there is none."""
+    entry = _load_entry(folder, stage_name, key)
+    return None if entry is None else entry[0]
+
+
+def _load_entry(folder: Path, stage_name: str, key: str) -> tuple[Outputs, Encoded] | None:
+    """A verified cache entry, decoded and as stored: None when there is none;
+    ``CacheEntryDamaged`` when the folder exists but its index is missing or garbled, or a
+    file is missing, unreadable, differs from the sha256 recorded when it was written, or
+    fails to decode."""
     if not folder.is_dir():
         return None
     encoded: Encoded = {}
@@ -131,7 +138,7 @@ def _load(folder: Path, stage_name: str, key: str) -> Outputs | None:
                                     f"({len(data)} bytes, {entry.get('bytes')} written)")
         encoded[name] = (entry["kind"], data)
     try:
-        return _decode(encoded)
+        return _decode(encoded), encoded
     except Exception as exc:  # noqa: BLE001 - any decoder failure means the entry is unusable
         raise CacheEntryDamaged(f"an output fails to load: {_brief(exc)}") from None
 
@@ -224,13 +231,14 @@ class StageCache:
                       "running without the cache")
             self.root = None
 
-    def load(self, stage_name: str, key: str) -> Outputs | None:
+    def load(self, stage_name: str, key: str) -> tuple[Outputs, Encoded] | None:
+        """A stage's outputs and their stored bytes, or None (no entry, or a damaged one)."""
         root = self.root   # once: another thread may give the cache up meanwhile
         if root is None:
             return None
         folder = root / stage_name / key
         try:
-            return _load(folder, stage_name, key)
+            return _load_entry(folder, stage_name, key)
         except CacheEntryDamaged as exc:
             self.warn(f"cache entry {stage_name}/{key} is damaged ({exc}); recomputing")
             _discard(folder)
@@ -255,6 +263,8 @@ class RunResult:
     keys: dict[str, str]
     cached: dict[str, bool]
     seconds: dict[str, float] = field(default_factory=dict)
+    #: "stage.table" -> the table's Parquet bytes, as the cache stores them (written once)
+    parquet: dict[str, bytes] = field(default_factory=dict)
 
 
 def _run_stage(s: Stage, res: RunResult, *, log: Any, cfg: Pipeline, cache: StageCache,
@@ -265,8 +275,9 @@ def _run_stage(s: Stage, res: RunResult, *, log: Any, cfg: Pipeline, cache: Stag
     off = [sec for sec in s.sections if getattr(cfg.section(sec), "enabled", True) is False]
     loaded = cache.load(s.name, key)
     if loaded is not None:
-        s.check_outputs(loaded)
-        res.outputs[s.name], res.cached[s.name] = loaded, True
+        decoded, encoded = loaded
+        s.check_outputs(decoded)
+        res.cached[s.name] = True
     else:
         if progress and not off:
             progress(s.name, "running")
@@ -281,7 +292,9 @@ def _run_stage(s: Stage, res: RunResult, *, log: Any, cfg: Pipeline, cache: Stag
         decoded = _decode(encoded)
         s.check_outputs(decoded)   # before it is stored: a broken contract is a bug
         cache.save(s.name, key, encoded)
-        res.outputs[s.name], res.cached[s.name] = decoded, False
+        res.cached[s.name] = False
+    res.outputs[s.name] = decoded
+    res.parquet.update((f"{s.name}.{name}", data) for name, (kind, data) in encoded.items() if kind == "parquet")
     res.seconds[s.name] = time.perf_counter() - t0
     if progress:
         progress(s.name, f"off ([{off[0]}].enabled = false)" if off else
@@ -352,4 +365,6 @@ def run_stages(stages: list[Stage], *, log: Any, log_key: str, cfg: Pipeline, ca
     res.outputs = {s.name: res.outputs[s.name] for s in order}   # in stage order, however they finished
     res.cached = {s.name: res.cached[s.name] for s in order}
     res.seconds = {s.name: res.seconds[s.name] for s in order}
+    res.parquet = {f"{s.name}.{n}": res.parquet[f"{s.name}.{n}"] for s in order for n in res.outputs[s.name]
+                   if f"{s.name}.{n}" in res.parquet}
     return res

@@ -28,7 +28,7 @@ from . import __version__
 from .config import load_pipeline
 from .errors import FieldevalError
 from .evaluation.survey_offset import disagreement
-from .io import file_sha256, to_jsonable, write_json, write_parquet
+from .io import atomic_write_bytes, file_sha256, to_jsonable, write_json
 from .logs.bindings import check_bindings
 from .logs.detections import detections_topic
 from .logs.reader import detect_format, open_log
@@ -163,12 +163,11 @@ def run_log(log_path: str | Path, out_dir: str | Path, *, pipeline: str | None =
         "stage_keys": result.keys,
         "packages": package_versions(),
     }
-    tables = {f"{stage_name}.{name}": value for stage_name, outputs in result.outputs.items()
-              for name, value in outputs.items() if isinstance(value, pd.DataFrame)}
+    tables = result.parquet       # the stage cache's bytes: each table is encoded once
     # staged next to OUT, then swapped in whole (fieldeval/outputs.py); the cache moves along
     with replace_folder(out_dir, keep=[cache, *keep]) as staged:
-        for name, table in tables.items():
-            write_parquet(staged / "tables" / f"{name}.parquet", table)
+        for name, data in tables.items():
+            atomic_write_bytes(staged / "tables" / f"{name}.parquet", data)
         write_json(staged / "manifest.json", manifest)
         write_json(staged / "metrics.json", metrics)
     _warn_what_the_metrics_say(log_path, out_dir, metrics)

@@ -335,7 +335,7 @@ def on_call(module, name, n):
     setattr(module, name, wrapped)
 
 if point == "tables":                    # 4th of 25 tables staged
-    on_call(run, "write_parquet", 4)
+    on_call(run, "atomic_write_bytes", 4)
 elif point == "metrics":                 # everything staged but metrics.json
     on_call(run, "write_json", 2)
 elif point == "before_exchange":         # cache already moved into the staging folder

@@ -178,9 +178,10 @@ class FrameDetector:
 @stage(version=7, sections=("topics", "rig", "localize", "detect"), outputs=OUTPUTS)
 def detect(camera: dict, log, cfg: Pipeline) -> dict:
     """Detect plants in every frame. Outputs ``frames`` (one row per frame with its status:
-    ``ok``, ``undecodable`` or ``oversized``, see :data:`FRAME_STATUSES`) and ``detections``
-    (boxes in full-resolution pixels). Each frame is decoded at the reduction its own header
-    size calls for. With frame workers (:func:`.detect_workers.frame_workers`) frames are
+    ``ok``, ``undecodable``, ``oversized`` or why its capture stamp is unusable, see
+    :data:`FRAME_STATUSES`), ``detections`` (boxes in full-resolution pixels) and
+    ``signal_checks`` (:func:`stamp_checks`). Each frame is decoded at the reduction its own
+    header size calls for. With frame workers (:func:`.detect_workers.frame_workers`) frames are
     decoded and detected in worker processes, with the same result. ``detector = "recorded"``
     decodes and detects nothing: the log's own boxes (:mod:`fieldeval.detection.recorded`;
     frames without a detections message: status ``no_detections``), plus ``recorded``."""
