@@ -12,7 +12,7 @@ observations up to and including it, so the replay stays causal.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import pandas as pd
@@ -89,44 +89,52 @@ def _candidates(last: np.ndarray, idx: np.ndarray, s_lo: np.ndarray, s_hi: np.nd
     return np.flatnonzero((s_hi[last] >= lo[fin].min() - reach_m) & (s_lo[last] <= hi[fin].max() + reach_m))
 
 
-_RECORD_COLUMNS = ("frame_index", "truncated", "y_max_px", "stamp_ns", "speed_m_s", "x_min_m", "x_max_m",
-                   "s_near_m", "s_far_m")
+def group_median(values: np.ndarray, group: np.ndarray, n_groups: int) -> np.ndarray:
+    """``np.median`` of ``values`` in each group ``0 .. n_groups - 1`` (none empty), exactly as
+    it computes it: the middle value, or the mean of the two middle ones; NaN where the group
+    holds a NaN."""
+    values = np.asarray(values, float)
+    order = np.lexsort((values, group))
+    v, g = values[order], group[order]
+    counts = np.bincount(g, minlength=n_groups)
+    starts = np.cumsum(counts) - counts
+    med = (v[starts + (counts - 1) // 2] + v[starts + counts // 2]) / 2
+    med[np.add.reduceat(np.isnan(v), starts) > 0] = np.nan
+    return med
 
 
-def _plant_record(obs: Mapping[str, Sequence], trigger_line_px: float) -> dict:
-    """One plant from its observations in frame order: the decision observation (the first
-    untruncated one whose near edge crossed the reference line, else the last), the causal
-    extent (median over the observations up to it) and the extent over all of them."""
-    o = {c: np.asarray(obs[c]) for c in _RECORD_COLUMNS}
-    full = ~o["truncated"].astype(bool)
-    use = full if full.any() else np.ones(len(full), bool)
-    u = {c: v[use] for c, v in o.items()}
-    crossed = np.flatnonzero(u["y_max_px"] >= trigger_line_px)
-    k = int(crossed[0]) if len(crossed) else len(u["frame_index"]) - 1
-    upto = u["frame_index"] <= u["frame_index"][k]
-    return {
-        "n_observations": len(full),
-        "n_untruncated": int(full.sum()),
-        "first_frame": int(o["frame_index"].min()),
-        "last_frame": int(o["frame_index"].max()),
-        "trigger_frame": int(u["frame_index"][k]),
-        "trigger_stamp_ns": int(u["stamp_ns"][k]),
-        "trigger_speed_m_s": float(u["speed_m_s"][k]),
-        **{c: float(np.median(u[c][upto])) for c in ("x_min_m", "x_max_m", "s_near_m", "s_far_m")},
-        "s_near_all_m": float(np.median(u["s_near_m"])),
-        "s_far_all_m": float(np.median(u["s_far_m"])),
-    }
-
-
-def _plant_records(gd: pd.DataFrame, track: np.ndarray, trigger_line_px: float, min_observations: int) -> list[dict]:
-    """:func:`_plant_record` of every track with at least ``min_observations``, in track order."""
+def plant_records(gd: pd.DataFrame, track: np.ndarray, trigger_line_px: float, min_observations: int) -> pd.DataFrame:
+    """One row per track with at least ``min_observations`` (in track order), from its
+    observations (``gd`` not empty) in frame order: the decision observation (the first
+    untruncated one whose near edge crossed the reference line, else the last untruncated
+    one; truncated ones count only for a plant never seen whole), the causal extent (median
+    over the decision observation and those before it) and the extent over all of them
+    (``*_all_m``). Vectorized over the plants (:func:`group_median`)."""
     order = np.lexsort((gd["frame_index"].to_numpy(), track))
-    tracks = track[order]
+    o = {c: gd[c].to_numpy()[order] for c in ("frame_index", "truncated", "y_max_px", "stamp_ns", "speed_m_s",
+                                              "x_min_m", "x_max_m", "s_near_m", "s_far_m")}
+    tracks, n = track[order], len(order)
     starts = np.flatnonzero(np.r_[True, tracks[1:] != tracks[:-1]])
-    ends = np.r_[starts[1:], len(order)]
-    cols = {c: gd[c].to_numpy()[order] for c in _RECORD_COLUMNS}
-    return [_plant_record({c: v[a:b] for c, v in cols.items()}, trigger_line_px)
-            for a, b in zip(starts, ends) if b - a >= min_observations]
+    sizes = np.diff(np.r_[starts, n])
+    g = np.repeat(np.arange(len(starts)), sizes)                 # group of each observation
+    full = ~o["truncated"].astype(bool)
+    n_full = np.add.reduceat(full, starts)
+    use = full | (n_full == 0)[g]
+    row = np.arange(n)
+    first_cross = np.minimum.reduceat(np.where(use & (o["y_max_px"] >= trigger_line_px), row, n), starts)
+    k = np.where(first_cross < n, first_cross, np.maximum.reduceat(np.where(use, row, -1), starts))
+    upto = use & (o["frame_index"] <= o["frame_index"][k][g])
+    out = {"n_observations": sizes, "n_untruncated": n_full, "first_frame": o["frame_index"][starts],
+           "last_frame": o["frame_index"][starts + sizes - 1], "trigger_frame": o["frame_index"][k],
+           "trigger_stamp_ns": o["stamp_ns"][k], "trigger_speed_m_s": o["speed_m_s"][k]}
+    for c in ("x_min_m", "x_max_m", "s_near_m", "s_far_m"):
+        out[c] = group_median(o[c][upto], g[upto], len(starts))
+    for c, of in (("s_near_all_m", "s_near_m"), ("s_far_all_m", "s_far_m")):
+        out[c] = group_median(o[of][use], g[use], len(starts))
+    keep = sizes >= min_observations
+    return pd.DataFrame({c: np.asarray(v)[keep].astype("int64" if c.startswith(("n_", "first", "last", "trigger_f",
+                                                                                "trigger_st")) else "float64")
+                         for c, v in out.items()})
 
 
 #: What the stage returns (checked by the runner: fieldeval.stages.graph.Table).
@@ -153,7 +161,7 @@ def register(localize: dict, cfg: Pipeline) -> dict:
         return {"plants": pd.DataFrame(columns=cols), "track_of_detection": pd.DataFrame(columns=["det_id", "track"])}
     track = associate(gd, params.match_distance_m)
     trigger_line_px = cfg.schedule.trigger_line_frac * localize["camera"]["height_px"]
-    plants = pd.DataFrame(_plant_records(gd, np.asarray(track), trigger_line_px, params.min_observations))
+    plants = plant_records(gd, np.asarray(track), trigger_line_px, params.min_observations)
     if len(plants):
         plants = plants.sort_values(["first_frame", "s_near_m"]).reset_index(drop=True)
         plants.insert(0, "plant_key", np.arange(len(plants), dtype=np.int64))

@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fieldeval.stages.register import _plant_record, associate, nozzle_for
+from fieldeval.stages.register import associate, group_median, nozzle_for, plant_records
 
 from .stage_tables import ground_detections
 
@@ -88,7 +88,7 @@ def test_plant_record_trigger_and_causal_extent():
         "x_min_m": [0.0, 0.10, 0.12, 0.50], "x_max_m": [0.1, 0.20, 0.24, 0.90],
         "s_near_m": [1.0, 1.10, 1.14, 2.00], "s_far_m": [1.2, 1.20, 1.26, 3.00],
     })
-    rec = _plant_record(obs, trigger_line_px=240.0)
+    rec = _one_plant(obs)
     # the truncated frame 0 is ignored; frame 2 is the first untruncated one past the line;
     # the extent is the median of the untruncated frames up to it (1 and 2), the "_all" one of 1-3
     assert (rec["trigger_frame"], rec["trigger_stamp_ns"], rec["trigger_speed_m_s"]) == (2, 30, 0.6)
@@ -101,5 +101,62 @@ def test_plant_record_never_crossing_uses_the_last_observation():
     obs = pd.DataFrame({"frame_index": [4, 5], "truncated": [False, False], "y_max_px": [10.0, 20.0],
                         "stamp_ns": [1, 2], "speed_m_s": [0.5, 0.5], "x_min_m": [0.0, 0.2], "x_max_m": [0.1, 0.3],
                         "s_near_m": [0.0, 0.2], "s_far_m": [0.1, 0.3]})
-    rec = _plant_record(obs, trigger_line_px=240.0)
+    rec = _one_plant(obs)
     assert rec["trigger_frame"] == 5 and rec["x_min_m"] == pytest.approx(0.1)
+
+
+def _one_plant(obs: pd.DataFrame) -> dict:
+    (rec,) = plant_records(obs, np.zeros(len(obs), np.int64), 240.0, 1).to_dict("records")
+    return rec
+
+
+def _reference_record(obs: pd.DataFrame, line_px: float) -> dict:
+    """The rule written for one plant, as a loop would: a second implementation."""
+    full = ~obs["truncated"].to_numpy(bool)
+    u = obs[full] if full.any() else obs
+    crossed = np.flatnonzero(u["y_max_px"].to_numpy() >= line_px)
+    k = int(crossed[0]) if len(crossed) else len(u) - 1
+    upto = u[u["frame_index"] <= u["frame_index"].iloc[k]]
+    return {"n_observations": len(obs), "n_untruncated": int(full.sum()), "first_frame": int(obs["frame_index"].min()),
+            "last_frame": int(obs["frame_index"].max()), "trigger_frame": int(u["frame_index"].iloc[k]),
+            "trigger_stamp_ns": int(u["stamp_ns"].iloc[k]), "trigger_speed_m_s": float(u["speed_m_s"].iloc[k]),
+            **{c: float(np.median(upto[c])) for c in ("x_min_m", "x_max_m", "s_near_m", "s_far_m")},
+            "s_near_all_m": float(np.median(u["s_near_m"])), "s_far_all_m": float(np.median(u["s_far_m"]))}
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_plant_records_equal_the_rule_plant_by_plant(seed):
+    """Many plants at once (vectorized) against the one-plant rule, bit for bit: odd and even
+    counts, plants seen only truncated, never crossing the line, a NaN extent, too few
+    observations, tracks given out of order."""
+    rng = np.random.default_rng(seed)
+    n_tracks, rows = 60, []
+    for t in rng.permutation(n_tracks):
+        frames = np.sort(rng.choice(500, size=int(rng.integers(1, 9)) + 2 * (not rows), replace=False))
+        only_truncated = rng.random() < 0.15
+        for f in frames:
+            rows.append({"track": t, "frame_index": int(f), "truncated": bool(only_truncated or rng.random() < 0.3),
+                         "y_max_px": float(rng.uniform(0, 480)), "stamp_ns": int(f) * 33_000_000,
+                         "speed_m_s": float(rng.uniform(0.2, 1.0)), "x_min_m": float(rng.normal()),
+                         "x_max_m": float(rng.normal()), "s_near_m": float(rng.normal()),
+                         "s_far_m": float(rng.normal())})
+    rows[0].update(truncated=False, s_far_m=float("nan"))   # a NaN where the extent over all is taken
+    obs = pd.DataFrame(rows).sample(frac=1.0, random_state=seed).reset_index(drop=True)
+    track = obs.pop("track").to_numpy()
+    got = plant_records(obs, track, 240.0, min_observations=2)
+    want = [_reference_record(obs[track == t].sort_values("frame_index"), 240.0) for t in range(n_tracks)
+            if (track == t).sum() >= 2]
+    assert len(got) == len(want) > 20
+    pd.testing.assert_frame_equal(got, pd.DataFrame(want), check_exact=True)
+    assert got["s_far_all_m"].isna().any()                   # the NaN case was exercised
+
+
+def test_group_median_is_numpys():
+    rng = np.random.default_rng(3)
+    g = rng.integers(0, 40, 400)
+    g[:40] = np.arange(40)                                     # no group empty
+    v = rng.normal(size=400)
+    v[7] = np.nan
+    got = group_median(v, g, 40)
+    want = [np.median(v[g == k]) for k in range(40)]
+    np.testing.assert_array_equal(got, want)
