@@ -29,6 +29,7 @@ Logs are made once with ``fieldeval simulate --scenario S --length-factor N --wi
 Usage:
     .venv/bin/python benchmarks/bench_replay.py [--lengths 1,4,16] [--jobs 2] [--many 8] [--repeat 1]
         [--scenario zhou2021_E2] [--width 640 --height 480 --fps 30] [--logs /tmp/fieldeval-bench] [--json OUT]
+        [--baseline TREE]   # e.g. git worktree add /tmp/old <commit>: both trees, length by length
 Targets (issue 22, 16x log): floor / replay >= 0.8; -j 2 on one log >= 1.6x; 8 logs -j 2 >= 1.8x;
 peak RSS 16x <= 1.1 x 1x.
 """
@@ -44,6 +45,7 @@ import tempfile
 import time
 from pathlib import Path
 
+REPO = Path(__file__).resolve().parent.parent
 TARGETS = {"floor_over_replay": 0.8, "frame_workers_speed_up": 1.6, "many_logs_speed_up": 1.8, "rss_over_1x": 1.1}
 
 
@@ -78,14 +80,19 @@ def log_span_s(path: Path) -> tuple[float, int]:
         return (log.end_ns - log.start_ns) / 1e9, frames
 
 
+#: Source tree whose fieldeval the replays run (``--baseline``; None: the one this process imports).
+TREE: list[Path | None] = [None]
+
+
 def fieldeval_run(logs: list[Path], jobs: int, cpus: set[int] | None) -> dict:
     """``fieldeval run LOG... --quiet -j jobs`` in a fresh process on ``cpus``, into a fresh
     output folder: wall s, CPU s and peak RSS (MiB) of that process."""
+    env = {**os.environ, "PYTHONPATH": str(TREE[0] or REPO)}   # run outside the repository: only this tree is seen
     with tempfile.TemporaryDirectory() as out:
         pin = (lambda: os.sched_setaffinity(0, cpus)) if cpus else None
         t0 = time.perf_counter()
         p = subprocess.Popen([*fieldeval_cmd(), "run", *map(str, logs), "--out", out, "--quiet", "-j", str(jobs)],
-                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, preexec_fn=pin)
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, preexec_fn=pin, env=env, cwd=out)
         err = p.stderr.read().decode(errors="replace")   # drained as it runs: a full pipe would block the run
         _, status, usage = os.wait4(p.pid, 0)
         wall = time.perf_counter() - t0
@@ -208,23 +215,34 @@ def main() -> None:
     ap.add_argument("--many", type=int, default=8, help="logs of the many-logs figure (0 or 1: none)")
     ap.add_argument("--repeat", type=int, default=1, help="take the fastest of this many runs of each timing")
     ap.add_argument("--json", metavar="OUT", help="also write the figures as JSON")
+    ap.add_argument("--baseline", metavar="TREE", type=Path,
+                    help="also time the fieldeval of this source tree (e.g. a git worktree of an older commit), "
+                         "length by length right before this one's, and print its table too")
     args = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "1")          # one OpenCV / BLAS thread per process
     all_cpus = set(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
     if all_cpus:
         os.sched_setaffinity(0, first_cpu(all_cpus))      # the floor loop on one core, like the replay
     lengths = [float(v) for v in args.lengths.split(",") if v.strip()]
-    res = {"scenario": args.scenario, "size": [args.width, args.height], "fps": args.fps, "jobs": args.jobs,
-           "many": args.many, "cpus": len(all_cpus or ()), "repeat": args.repeat, "targets": TARGETS, "lengths": []}
+    trees = ([("baseline", args.baseline.resolve())] if args.baseline else []) + [("this tree", None)]
+    runs = {name: {"scenario": args.scenario, "size": [args.width, args.height], "fps": args.fps, "jobs": args.jobs,
+                   "many": args.many, "cpus": len(all_cpus or ()), "repeat": args.repeat, "targets": TARGETS,
+                   "tree": str(tree or REPO), "lengths": []} for name, tree in trees}
     for f in lengths:
-        row = one_length(args, f, make_log(args, f), all_cpus)
-        row["rss_over_first"] = row["replay"]["rss_mib"] / (res["lengths"] or [row])[0]["replay"]["rss_mib"]
-        res["lengths"].append(row)
-        print(f"{f:g}x: floor {row['floor']['wall_s']:.2f} s, replay {row['replay']['wall_s']:.2f} s "
-              f"(floor / replay {row['floor_over_replay']:.2f})", flush=True)
-    print_table(res)
+        log = make_log(args, f)
+        for name, tree in trees:
+            TREE[0] = tree
+            res = runs[name]
+            row = one_length(args, f, log, all_cpus)
+            row["rss_over_first"] = row["replay"]["rss_mib"] / (res["lengths"] or [row])[0]["replay"]["rss_mib"]
+            res["lengths"].append(row)
+            print(f"{name}, {f:g}x: floor {row['floor']['wall_s']:.2f} s, replay {row['replay']['wall_s']:.2f} s "
+                  f"(floor / replay {row['floor_over_replay']:.2f})", flush=True)
+    for name, _ in trees:
+        print(f"\n{name}: {runs[name]['tree']}", end="")
+        print_table(runs[name])
     if args.json:
-        Path(args.json).write_text(json.dumps(res, indent=1) + "\n")
+        Path(args.json).write_text(json.dumps(runs if args.baseline else runs["this tree"], indent=1) + "\n")
 
 
 if __name__ == "__main__":
