@@ -107,7 +107,7 @@ class Log:
         """Sorted log times (int64 ns) of every message of each of ``topics``, payloads not read."""
         topics = self._check_topics(topics) or []
         times: dict[str, array] = {t: array("q") for t in topics}
-        for topic, t, _ in self.raw_messages(topics) if topics else ():
+        for topic, t, _ in self.raw_messages(topics):
             times[topic].append(t)
         return {t: np.sort(np.frombuffer(times[t], np.int64)) if len(times[t]) else np.zeros(0, np.int64)
                 for t in topics}
