@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from logfactory import Event, make_tiny_log, write_mcap
+from logfactory import ALL_ROLES, Event, make_tiny_log, write_mcap
 
 from fieldeval.config import load_pipeline
 from fieldeval.errors import FieldevalError
@@ -29,6 +29,7 @@ from fieldeval.logs.reader import open_log
 from fieldeval.logs.roles import DEFAULT_TOPICS
 from fieldeval.logs.signals import increasing_run
 from fieldeval.logs.writer import header
+from fieldeval.run import run_log
 from fieldeval.stages.camera import camera
 from fieldeval.stages.detect import detect
 from fieldeval.stages.read import read
@@ -465,3 +466,17 @@ def test_replay_grids_are_bounded_whatever_the_stamps():
         replay.resimulate(valves, "cascaded", 3.0e5, params)
     with pytest.raises(FieldevalError, match="dt_s must be a positive number"):
         replay.resimulate(valves, "cascaded", 3.0e5, params, dt_s=float("nan"))
+
+
+def test_camera_stage_without_camera_info_and_the_run_says_so_in_one_line(tmp_path):
+    """No CameraInfo topic: the camera stage gives nothing, and a run whose pipeline sets no
+    [rig].camera_matrix stops with one line naming both ways to give the intrinsics."""
+    roles = [r for r in ALL_ROLES if r != "camera_info"]
+    path = tmp_path / "no_info.mcap"
+    write_mcap(path, make_tiny_log(5, roles=roles))
+    with open_log(path) as log:
+        assert camera.func(log, CFG) == {}
+    with pytest.raises(FieldevalError) as exc:
+        run_log(path, tmp_path / "out")
+    line = _one_line(exc)
+    assert "no camera intrinsics" in line and "[topics].camera_info" in line and "[rig].camera_matrix" in line
