@@ -30,6 +30,7 @@ from fieldeval.logs.roles import DEFAULT_TOPICS
 from fieldeval.logs.signals import increasing_run
 from fieldeval.logs.writer import header
 from fieldeval.run import run_log
+from fieldeval.stages import detect_workers
 from fieldeval.stages.camera import camera
 from fieldeval.stages.detect import detect
 from fieldeval.stages.read import read
@@ -480,3 +481,27 @@ def test_camera_stage_without_camera_info_and_the_run_says_so_in_one_line(tmp_pa
         run_log(path, tmp_path / "out")
     line = _one_line(exc)
     assert "no camera intrinsics" in line and "[topics].camera_info" in line and "[rig].camera_matrix" in line
+
+
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_unusable_stamps_on_the_first_and_last_frame_are_skipped_after_the_pass(tmp_path, jobs):
+    """The first frame stamped an hour ahead (outside the log), the last one repeating the
+    stamp before it: detect, which checks the stamps after its one pass (with -j 2 in frame
+    workers too), skips exactly the frames that the separate header pass names."""
+    tiny = make_tiny_log(12)
+    ev = _of(tiny, FRAMES)
+    _restamp(ev[0], _stamp_of(ev[0]) + 3600 * NS)
+    _restamp(ev[-1], _stamp_of(ev[-2]))
+    path = tmp_path / "edges.mcap"
+    write_mcap(path, tiny)
+    with open_log(path) as log, detect_workers.frame_workers(jobs):
+        expected = images.frame_stamp_problems(log)
+        det = detect.func(camera.func(log, CFG), log, CFG)
+    last = len(ev) - 1
+    assert expected == {0: "stamp_outside_log", last: "stamp_repeated"}
+    frames = det["frames"].set_index("frame_index")
+    for k, reason in expected.items():
+        assert frames.loc[k, "status"] == reason and frames.loc[k, "n_detections"] == 0
+        assert k not in set(det["detections"]["frame_index"])
+    assert (frames.drop(index=list(expected))["status"] == "ok").all()
+    assert det["signal_checks"] == {FRAMES: {"stamp_outside_log": 1, "stamp_repeated": 1}}
