@@ -10,7 +10,6 @@ input hashes, package versions), and ``tables/<stage>.<table>.parquet``.
 
 from __future__ import annotations
 
-import contextlib
 import platform
 import sys
 import time
@@ -116,10 +115,14 @@ def run_log(log_path: str | Path, out_dir: str | Path, *, pipeline: str | None =
     out_dir = Path(out_dir)
     cache = output_cache_folder(out_dir, cache_dir)  # OUT checked first: one line, before the replay
     t_start = time.perf_counter()
-    detect_format(log_path)      # a regular file or bag folder (a FIFO would block the hashing), then
-    with ThreadPoolExecutor(max_workers=1) as hashing, contextlib.ExitStack() as stack:
-        log_sha_soon = hashing.submit(file_sha256, log_path)   # beside the check at open (hashlib lets go of the GIL)
-        log = stack.enter_context(open_log(log_path, salvage=salvage))
+    # the log's sha256 on a thread beside the check at open (hashlib lets go of the GIL), once the
+    # path is known to be a regular file or a bag folder (a FIFO would block it); a log refused
+    # at open gives its one line without waiting for the hash
+    detect_format(log_path)
+    hashing = ThreadPoolExecutor(max_workers=1)
+    log_sha_soon = hashing.submit(file_sha256, log_path)
+    hashing.shutdown(wait=False)
+    with open_log(log_path, salvage=salvage) as log:
         pipe_path = pipeline_for_log(log, pipeline)
         cfg = load_pipeline(pipe_path, overrides)
         with detect_workers.frame_workers(frame_workers):

@@ -704,3 +704,23 @@ def test_other_mcap_layouts_read_the_same(options, logs, tiny, tmp_path):
     for role in TABLE_ROLES:
         pd.testing.assert_frame_equal(got[role], tiny.tables[role], check_exact=True)
     assert [f[4] for f in got["frames"]] == [d for *_, d in tiny.frames]
+
+
+def test_a_bag_that_vanishes_before_a_second_thread_reads_it_is_one_line(tmp_path):
+    """A second thread opens its own rosbags reader; if the bag is gone by then, that is one
+    FieldevalError line naming the log, not rosbags' traceback."""
+    path = write_rosbag1(tmp_path / "gone.bag", make_tiny_log(5))
+    errors: list[BaseException] = []
+    with open_log(path) as log:
+        path.unlink()
+
+        def read() -> None:
+            try:
+                list(log.raw_messages())
+            except BaseException as exc:  # noqa: BLE001 - checked below
+                errors.append(exc)
+        t = threading.Thread(target=read)
+        t.start()
+        t.join(30)
+    assert len(errors) == 1 and isinstance(errors[0], FieldevalError)
+    assert str(path) in str(errors[0]) and "no longer readable" in str(errors[0])

@@ -101,8 +101,12 @@ class RosbagsLog(Log):
             if me not in self._others:
                 from rosbags.highlevel import AnyReader
 
-                other = AnyReader([self.path], default_typestore=self._fallback)
-                other.open()
+                try:
+                    other = AnyReader([self.path], default_typestore=self._fallback)
+                    other.open()
+                except Exception as exc:      # the bag changed since it was checked at open
+                    raise FieldevalError(f"log {self.path}: no longer readable as a {self.format} "
+                                         f"({_one_line(exc)}); did it change while it was read?") from None
                 self._others[me] = other
             return self._others[me]
 
