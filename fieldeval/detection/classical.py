@@ -39,7 +39,7 @@ import cv2
 import numpy as np
 
 from ..errors import FieldevalError
-from .exg import excess_green, merge_by_centre_distance
+from .exg import components, excess_green, merge_by_centre_distance
 
 if TYPE_CHECKING:
     from ..sections import Detect
@@ -163,7 +163,7 @@ def exg_improved_detector(**params: float):
         opened = mask
         if (k := _disc(p["close_px"] * s)) is not None:
             mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, k)
-        n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+        n, labels, stats = components(mask)
         if p["max_texture"] > 0:
             gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
             texture = np.abs(cv2.Laplacian(gray, cv2.CV_16S, ksize=3))
