@@ -224,6 +224,39 @@ def flat_ground(metres_per_px: float) -> ToGround:
     return to_ground
 
 
+#: Images up to this many pixels get a table of ground positions (:func:`on_half_pixels`),
+#: after :data:`TABLE_AFTER_FRAMES` frames of their size (a log's frames; not a folder of photos
+#: of many sizes): 16 bytes for each of ~4 half-pixel points a pixel, 20 MB at 640 x 480.
+TABLE_MAX_PIXELS = 640 * 480
+TABLE_AFTER_FRAMES = 16
+
+
+def on_half_pixels(to_ground: ToGround, width_px: int, height_px: int) -> ToGround:
+    """``to_ground`` for an image of ``width_px`` x ``height_px``, looked up where it is asked
+    for points on the half-pixel grid of edge coordinates (0, 0.5, .. width_px), where the
+    centres of boxes with integer edges lie, and computed by ``to_ground`` elsewhere. The table
+    holds ``to_ground``'s own values (computed a band of rows at a time: 0.03 s at 320 x 240),
+    so a lookup gives what a call gives, at a tenth of its cost per frame."""
+    u = np.arange(2 * width_px + 1) / 2.0
+    rows = np.arange(2 * height_px + 1) / 2.0
+    gx, gy = np.empty((rows.size, u.size)), np.empty((rows.size, u.size))
+    for band in np.array_split(np.arange(rows.size), max(1, rows.size // 32)):
+        uu, vv = np.meshgrid(u, rows[band])
+        x, y = to_ground(uu.ravel(), vv.ravel())
+        gx[band], gy[band] = np.reshape(x, uu.shape), np.reshape(y, uu.shape)
+
+    def lookup(u_px: np.ndarray, v_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        u2, v2 = np.multiply(u_px, 2.0), np.multiply(v_px, 2.0)
+        with np.errstate(invalid="ignore"):   # NaN: no integer equals it, so the model is asked
+            iu, iv = u2.astype(np.intp), v2.astype(np.intp)
+        if (np.array_equal(iu, u2) and np.array_equal(iv, v2) and iu.size and iu.min() >= 0 and iv.min() >= 0
+                and iu.max() <= 2 * width_px and iv.max() <= 2 * height_px):
+            return gx[iv, iu], gy[iv, iu]
+        return to_ground(u_px, v_px)
+
+    return lookup
+
+
 def exg_otsu_detector(*, min_area_px: int, min_exg: float, min_contrast_exg: float,
                       max_vegetation_fraction: float, merge_distance_m: float, merge_min_fill: float,
                       to_ground: ToGround) -> Detector:
@@ -231,6 +264,17 @@ def exg_otsu_detector(*, min_area_px: int, min_exg: float, min_contrast_exg: flo
     :func:`vegetation_split` and the ground merge of :func:`merge_on_ground`.
     ``to_ground`` maps pixel-edge coordinates of the image given to the ground (m).
     Score = foreground fill of the box."""
+    grounds: dict[tuple[int, int], ToGround] = {}   # to_ground on the half-pixel grid, per image size
+    seen: dict[tuple[int, int], int] = {}
+
+    def ground_of(w_px: int, h_px: int) -> ToGround:
+        if (w_px, h_px) in grounds:
+            return grounds[w_px, h_px]
+        seen[w_px, h_px] = n = seen.get((w_px, h_px), 0) + 1
+        if n < TABLE_AFTER_FRAMES or w_px * h_px > TABLE_MAX_PIXELS or len(grounds) >= 4:
+            return to_ground
+        grounds[w_px, h_px] = on_half_pixels(to_ground, w_px, h_px)
+        return grounds[w_px, h_px]
 
     def detect(image_bgr: np.ndarray) -> np.ndarray:
         exg = excess_green_signed(image_bgr)
@@ -247,7 +291,7 @@ def exg_otsu_detector(*, min_area_px: int, min_exg: float, min_contrast_exg: flo
             return np.zeros((0, 5))
         x, y, w, h, area = (st[:, k].astype(float) for k in range(5))
         integral = cv2.integral(mask, sdepth=cv2.CV_32S)
-        boxes = merge_on_ground(np.column_stack([x, y, x + w, y + h, area]), to_ground, merge_distance_m,
+        boxes = merge_on_ground(np.column_stack([x, y, x + w, y + h, area]), ground_of(*mask.shape[::-1]), merge_distance_m,
                                 integral, merge_min_fill)
         fill = _box_sum(integral, boxes[:, :4]) / np.maximum((boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1]), 1.0)
         return np.column_stack([boxes[:, :4], np.clip(fill, 0.0, 1.0)])
