@@ -28,12 +28,18 @@ ToGround = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 
 def components(mask: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
-    """``(n, labels int32, stats)``: the 8-connected components of a 0/non-0 uint8 mask, as
+    """``(n, labels, stats)``: the 8-connected components of a 0/non-0 uint8 mask, as
     ``cv2.connectedComponentsWithStats(mask, connectivity=8)`` gives them (the same labels, in
     the same order, and the same stats) in about half its time: OpenCV's block-based BBDT
-    labelling, where the default for 8-connectivity is Spaghetti (0.28 against 0.60 ms a
-    320 x 240 frame, one thread; tests/detection/test_components.py holds them equal)."""
-    n, labels, stats, _ = cv2.connectedComponentsWithStatsWithAlgorithm(mask, 8, cv2.CV_32S, cv2.CCL_BBDT)
+    labelling (the default for 8-connectivity is Spaghetti), into uint16 labels where an image
+    cannot hold more components than they count (8-connected components are at least two
+    pixels apart: at most a quarter of the pixels, rounded up), else int32. The smaller labels
+    image also keeps glibc from mapping and unmapping it on every frame (a 320 x 240 frame's
+    int32 labels are 300 KB, past its mmap threshold: 300 page faults a frame).
+    tests/test_detection_exact_paths.py holds them equal."""
+    h, w = mask.shape[:2]
+    ltype = cv2.CV_16U if ((h + 1) // 2) * ((w + 1) // 2) < 65535 else cv2.CV_32S
+    n, labels, stats, _ = cv2.connectedComponentsWithStatsWithAlgorithm(mask, 8, ltype, cv2.CCL_BBDT)
     return n, labels, stats
 
 
