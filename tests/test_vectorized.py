@@ -164,3 +164,31 @@ def test_event_indices_equal_per_event_loop():
         for key, v in w.items():
             # the stretches' sums run left to right, error_indices' np.sum pairwise: 1e-12
             assert got[key] == v if key == "t_ns" else math.isclose(got[key], v, rel_tol=1e-12, abs_tol=1e-15), key
+
+
+def _event_volume_loop(events: pd.DataFrame, pressure: pd.DataFrame | None, p: Actuate) -> np.ndarray:
+    """``actuate.event_volume_l`` as it was: one grid, interpolation and trapezoid per event."""
+    out = np.zeros(len(events))
+    for k, (on, off) in enumerate(zip(events["t_on_ns"], events["t_off_ns"])):
+        t = np.linspace(on, off, max(2, int((off - on) / 1e6) + 1))
+        pres = (np.interp(t, pressure["t_ns"].to_numpy(float), pressure["pressure_pa"].to_numpy(float))
+                if pressure is not None else np.full(len(t), p.nominal_pressure_pa))
+        q = actuate.orifice_flow_lpm(pres, p.nozzle_flow_lpm, p.nominal_pressure_pa) / 60.0
+        out[k] = np.trapezoid(q, t / 1e9)
+    return out
+
+
+def test_event_volumes_equal_per_event_loop_to_the_bit():
+    """Stamps of 2023 (beyond 2^53 ns: rounded to float as linspace rounds them), events of no
+    length, of less than one step, of a step and a half, long ones and reversed ones."""
+    p, rng = Actuate(), np.random.default_rng(5)
+    t0 = 1_700_000_000_000_000_000
+    for trial in range(200):
+        k = int(rng.integers(0, 25))
+        on = t0 + rng.integers(0, 10**10, k)
+        dur = rng.choice([0, 1, 999_999, 1_000_000, 1_500_000, 3_333_333, 250_000_000, 1_234_567_891], k)
+        events = pd.DataFrame({"t_on_ns": on, "t_off_ns": on + dur * rng.choice([1, 1, 1, -1], k)})
+        pressure = None if trial % 4 == 0 else pd.DataFrame(
+            {"t_ns": np.sort(t0 + rng.integers(0, 10**10, 50)), "pressure_pa": rng.random(50) * 3e5 - 2e4})
+        got, want = actuate.event_volume_l(events, pressure, p), _event_volume_loop(events, pressure, p)
+        assert got.shape == want.shape and np.array_equal(got, want)

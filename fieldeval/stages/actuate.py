@@ -74,21 +74,33 @@ def flow_series(events: pd.DataFrame, n_nozzles: int, pressure: pd.DataFrame | N
 
 
 def event_volume_l(events: pd.DataFrame, pressure: pd.DataFrame | None, p: Actuate) -> np.ndarray:
-    """Volume of each event (l): the orifice flow integrated over its open interval (1 ms steps)."""
-    out = np.zeros(len(events))
-    has_p = pressure is not None and len(pressure) > 0
-    if has_p:   # converted once, not once per event (that was quadratic in the log's length)
-        p_t, p_pa = pressure["t_ns"].to_numpy(float), pressure["pressure_pa"].to_numpy(float)
-    for k, (on, off) in enumerate(zip(events["t_on_ns"], events["t_off_ns"])):
-        grid_points(on, off, 1_000_000, "actuate event volume")
-        t = np.linspace(on, off, max(2, int((off - on) / 1e6) + 1))
-        if has_p:
-            pres = np.interp(t, p_t, p_pa)
-        else:
-            pres = np.full(len(t), p.nominal_pressure_pa)
-        q_l_per_s = orifice_flow_lpm(pres, p.nozzle_flow_lpm, p.nominal_pressure_pa) / 60.0
-        out[k] = np.trapezoid(q_l_per_s, t / NS)
-    return out
+    """Volume of each event (l): the orifice flow integrated over its open interval (1 ms steps),
+    by the trapezoid rule. All events' grids are made at once, with ``np.linspace``'s operations
+    (``i * step + start``, the last point set to the stop), interpolated and converted to flow
+    in one call each; each event's sum is one ``np.add.reduce`` of its slice, as
+    ``np.trapezoid`` sums it, so every volume is the per-event loop's to the bit."""
+    on, off = events["t_on_ns"].to_numpy(np.int64), events["t_off_ns"].to_numpy(np.int64)
+    for a, b in zip(on.tolist(), off.tolist()):
+        grid_points(a, b, 1_000_000, "actuate event volume")
+    if not len(on):
+        return np.zeros(0)
+    n = np.maximum(2, ((off - on) / 1e6).astype(np.int64) + 1)      # points of each event's grid
+    starts = np.cumsum(n) - n
+    i = (np.arange(int(n.sum())) - np.repeat(starts, n)).astype(float)
+    start_f, stop_f = on.astype(float), off.astype(float)
+    delta, div = stop_f - start_f, (n - 1).astype(float)
+    step = delta / div
+    zero = step == 0                                                 # np.linspace's denormal branch
+    t = np.where(np.repeat(zero, n), i / np.repeat(div, n) * np.repeat(delta, n), i * np.repeat(step, n))
+    t += np.repeat(start_f, n)
+    t[starts + n - 1] = stop_f
+    if pressure is not None and len(pressure) > 0:
+        pres = np.interp(t, pressure["t_ns"].to_numpy(float), pressure["pressure_pa"].to_numpy(float))
+    else:
+        pres = np.full(len(t), p.nominal_pressure_pa)
+    q_l_per_s = orifice_flow_lpm(pres, p.nozzle_flow_lpm, p.nominal_pressure_pa) / 60.0
+    area = np.diff(t / NS) * (q_l_per_s[1:] + q_l_per_s[:-1]) / 2.0  # across two events: unused
+    return np.array([np.add.reduce(area[a:a + k - 1]) for a, k in zip(starts.tolist(), n.tolist())])
 
 
 #: What the stage returns (checked by the runner: fieldeval.stages.graph.Table).
