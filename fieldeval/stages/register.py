@@ -44,15 +44,18 @@ def associate(gd: pd.DataFrame, match_distance_m: float, min_overlap: float = 0.
     n_tracks = 0
     s_lo, s_hi = np.minimum(box[:, 2], box[:, 3]), np.maximum(box[:, 2], box[:, 3])
     reach = max(float(match_distance_m), 0.0) + 1e-6   # + 1 um: rounding of the centre distance
+    lo_edge, hi_edge = box[:, [0, 2]], box[:, [1, 3]]                  # (x_min, s_near), (x_max, s_far)
     for _, idx in gd.groupby("frame_index", sort=True).indices.items():
         idx = np.sort(idx)
         if n_tracks:
             cand = _candidates(last[:n_tracks], idx, s_lo, s_hi, reach, min_overlap)
             lb = last[cand]
-            ix = np.clip(np.minimum(box[idx, None, 1], box[None, lb, 1]) - np.maximum(box[idx, None, 0], box[None, lb, 0]), 0, None)
-            iy = np.clip(np.minimum(box[idx, None, 3], box[None, lb, 3]) - np.maximum(box[idx, None, 2], box[None, lb, 2]), 0, None)
-            overlap = ix * iy / np.minimum(area[idx, None], area[None, lb])
-            dist = np.hypot(centre[idx, None, 0] - centre[None, lb, 0], centre[idx, None, 1] - centre[None, lb, 1])
+            # intersection along x and along track at once: (detections, tracks, 2)
+            inter = np.clip(np.minimum(hi_edge[idx, None], hi_edge[None, lb]) - np.maximum(lo_edge[idx, None], lo_edge[None, lb]),
+                            0, None)
+            overlap = inter[..., 0] * inter[..., 1] / np.minimum(area[idx, None], area[None, lb])
+            d = centre[idx, None] - centre[None, lb]
+            dist = np.hypot(d[..., 0], d[..., 1])
             near = np.where(dist < match_distance_m, 1.0 - dist / match_distance_m, 0.0)
             score = np.where(overlap >= min_overlap, 1.0 + overlap, near)
             i_s, j_s = np.nonzero(score > 0)
