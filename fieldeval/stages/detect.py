@@ -208,21 +208,23 @@ def detect(camera: dict, log, cfg: Pipeline) -> dict:
     if cfg.detect.detector == "cnn" and cfg.detect.model:
         from ..detection.detectors import DomainWatch
         watch = DomainWatch.of_model(cfg.detect.model, f"log {log.path}")
-    frame_rows, det_rows = [], []
+    frame_rows = []
     for row, boxes, green in results:
         frame_rows.append((*row, len(boxes)))
         if watch is not None and green is not None:
             watch.count(green, len(boxes))
-        det_rows += [(row[0], row[1], *map(float, b)) for b in boxes]
     if watch is not None:
         watch.finish()
     frames_df = pd.DataFrame(frame_rows, columns=["frame_index", "stamp_ns", "log_time_ns", "width_px",
                                                   "height_px", "status", "n_detections"])
     frames_df = frames_df.astype({"frame_index": "int64", "stamp_ns": "int64", "log_time_ns": "int64",
                                   "width_px": "int64", "height_px": "int64", "n_detections": "int64"})
-    detections = pd.DataFrame(det_rows, columns=["frame_index", "stamp_ns", "x_min_px", "y_min_px",
-                                                 "x_max_px", "y_max_px", "score"])
-    detections = detections.astype({"frame_index": "int64", "stamp_ns": "int64"})
+    n_boxes = frames_df["n_detections"].to_numpy()
+    boxes = np.concatenate([np.zeros((0, 5))] + [b for _, b, _ in results]).astype(np.float64).reshape(-1, 5)
+    detections = pd.DataFrame({"frame_index": np.repeat(frames_df["frame_index"].to_numpy(), n_boxes),
+                               "stamp_ns": np.repeat(frames_df["stamp_ns"].to_numpy(), n_boxes),
+                               **{c: boxes[:, k] for k, c in enumerate(["x_min_px", "y_min_px", "x_max_px",
+                                                                        "y_max_px", "score"])}})
     if cfg.rig.camera_matrix is None:
         check_frame_size(log, cfg.topics.camera_info, topic, camera.get("camera_info"), frames_df)
     return {"frames": frames_df, "detections": detections, "signal_checks": stamp_checks(topic, frames_df)}
