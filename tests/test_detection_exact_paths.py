@@ -3,8 +3,10 @@
 * fieldeval.detection.exg.components: OpenCV's BBDT labelling gives what the default
   ``cv2.connectedComponentsWithStats(connectivity=8)`` gives (labels, order, stats), and the
   components are those of an independent labelling (scipy.ndimage.label, 8-connected);
-* fieldeval.detection.exg.on_half_pixels: the table gives the camera model's own values, on
-  the grid, at its edges and above the horizon, and every other point goes to the model.
+* fieldeval.detection.exg.on_half_pixels: the table gives the camera model's values, on the
+  grid, at its edges and above the horizon (within an ulp: BLAS may sum the rotation's three
+  products differently by batch size on another CPU), and every other point goes to the model;
+  the detector gives the same boxes with and without tables.
 """
 
 from __future__ import annotations
@@ -18,7 +20,8 @@ from hypothesis.extra.numpy import arrays
 from scipy import ndimage
 
 from fieldeval import geometry
-from fieldeval.detection.exg import TABLE_AFTER_FRAMES, components, exg_otsu_detector, on_half_pixels
+from fieldeval.detection import exg
+from fieldeval.detection.exg import components, exg_otsu_detector, on_half_pixels
 
 
 def assert_as_opencv_default(mask: np.ndarray) -> None:
@@ -90,39 +93,46 @@ def test_half_pixel_table_gives_the_models_values(tilt_deg):
     off = [(np.array([0.25]), np.array([3.0])), (np.array([-0.5]), np.array([1.0])),
            (np.array([w + 0.5]), np.array([1.0])), (np.array([1.0, 2.0]), np.array([h + 1.0, 2.0])),
            (np.array([np.nan]), np.array([1.0]))]
-    for u, v in grid + off:
-        got, want = table(u, v), to_ground(u, v)
-        for a, b in zip(got, want):
-            np.testing.assert_array_equal(a, b)   # NaN where the model gives NaN
+    for u, v in grid:
+        for a, b in zip(table(u, v), to_ground(u, v)):
+            np.testing.assert_allclose(a, b, rtol=4e-16, atol=1e-18)   # NaN where the model gives NaN
+    for u, v in off:   # the model itself
+        for a, b in zip(table(u, v), to_ground(u, v)):
+            np.testing.assert_array_equal(a, b)
     if tilt_deg == 95.0:
         uu, vv = np.meshgrid(np.arange(2 * w + 1) / 2, np.arange(2 * h + 1) / 2)
         x, _ = table(uu.ravel(), vv.ravel())
         assert 0 < np.isnan(x).sum() < x.size
 
 
-def test_the_detector_tabulates_a_size_only_after_frames_of_it():
-    """The detector gives the same boxes before and after the table of its image size exists
-    (from frame TABLE_AFTER_FRAMES on), and the table is asked for no other size."""
-    calls = []
+def test_the_detector_gives_the_same_boxes_with_and_without_tables(monkeypatch):
+    """Frames of five sizes (more than a detector keeps tables of), some coming back: the boxes
+    are those of a detector that never makes a table, and the model is called for the tables
+    only (one band of rows at a time), never per frame, below the size limit."""
     model = tilted_camera(80, 60, 20.0)
+    calls = []
 
     def to_ground(u, v):
         calls.append(np.size(u))
         return model(u, v)
 
-    detect = exg_otsu_detector(min_area_px=3, min_exg=10, min_contrast_exg=20, max_vegetation_fraction=0.7,
-                               merge_distance_m=0.05, merge_min_fill=0.0, to_ground=to_ground)
-    img = np.full((60, 80, 3), (40, 60, 90), np.uint8)   # soil, BGR
-    for x0, y0 in ((5, 5), (14, 9), (40, 30), (60, 44)):
-        img[y0:y0 + 6, x0:x0 + 6] = (30, 170, 40)          # leaves
-    boxes, calls_per_frame = [], []
-    for _ in range(TABLE_AFTER_FRAMES + 3):
-        calls.clear()
-        boxes.append(detect(img))
-        calls_per_frame.append(list(calls))
-    assert len(boxes[0]) >= 2
-    for b in boxes[1:]:
-        np.testing.assert_array_equal(b, boxes[0])
-    small = [[n for n in c if n <= 4] for c in calls_per_frame]
-    assert all(small[:TABLE_AFTER_FRAMES - 1]) and not any(small[TABLE_AFTER_FRAMES:])
-    assert sum(calls_per_frame[TABLE_AFTER_FRAMES - 1]) == 161 * 121   # the table: every half pixel
+    def detector():
+        return exg_otsu_detector(min_area_px=3, min_exg=10, min_contrast_exg=20, max_vegetation_fraction=0.7,
+                                 merge_distance_m=0.08, merge_min_fill=0.0, to_ground=to_ground)
+
+    def frame(w, h):
+        img = np.full((h, w, 3), (40, 60, 90), np.uint8)            # soil, BGR
+        for x0, y0 in ((5, 5), (14, 9), (40, 30), (w - 12, h - 10)):
+            img[y0:y0 + 6, x0:x0 + 6] = (30, 170, 40)                # leaves, two of them close
+        return img
+
+    sizes = [(80, 60), (96, 60), (80, 72), (64, 50), (100, 80), (80, 60), (96, 60)]
+    with_tables = detector()
+    got = [with_tables(frame(w, h)) for w, h in sizes]
+    assert all(n > 100 for n in calls)                               # table bands only
+    monkeypatch.setattr(exg, "TABLE_MAX_PIXELS", 0)
+    plain = detector()
+    want = [plain(frame(w, h)) for w, h in sizes]
+    assert any(len(b) < 4 for b in want)                             # a merge happened
+    for g, w in zip(got, want):
+        np.testing.assert_array_equal(g, w)

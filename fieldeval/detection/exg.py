@@ -230,11 +230,11 @@ def flat_ground(metres_per_px: float) -> ToGround:
     return to_ground
 
 
-#: Images up to this many pixels get a table of ground positions (:func:`on_half_pixels`),
-#: after :data:`TABLE_AFTER_FRAMES` frames of their size (a log's frames; not a folder of photos
-#: of many sizes): 16 bytes for each of ~4 half-pixel points a pixel, 20 MB at 640 x 480.
+#: Images up to this many pixels get a table of ground positions (:func:`on_half_pixels`):
+#: 16 bytes for each of ~4 half-pixel points a pixel, 20 MB at 640 x 480. A detector keeps the
+#: tables of its last :data:`TABLES_KEPT` image sizes (a log's frames have one or two).
 TABLE_MAX_PIXELS = 640 * 480
-TABLE_AFTER_FRAMES = 16
+TABLES_KEPT = 4
 
 
 def on_half_pixels(to_ground: ToGround, width_px: int, height_px: int) -> ToGround:
@@ -242,7 +242,10 @@ def on_half_pixels(to_ground: ToGround, width_px: int, height_px: int) -> ToGrou
     for points on the half-pixel grid of edge coordinates (0, 0.5, .. width_px), where the
     centres of boxes with integer edges lie, and computed by ``to_ground`` elsewhere. The table
     holds ``to_ground``'s own values (computed a band of rows at a time: 0.03 s at 320 x 240),
-    so a lookup gives what a call gives, at a tenth of its cost per frame."""
+    so a lookup gives what a call gives (to the bit here; where BLAS sums the camera rotation's
+    three products differently for a batch of another size, within an ulp), at a tenth of its
+    cost per frame. Which frames use the table depends on nothing but their size, so a replay
+    in frame workers is that of one process on any machine."""
     u = np.arange(2 * width_px + 1) / 2.0
     rows = np.arange(2 * height_px + 1) / 2.0
     gx, gy = np.empty((rows.size, u.size)), np.empty((rows.size, u.size))
@@ -271,15 +274,14 @@ def exg_otsu_detector(*, min_area_px: int, min_exg: float, min_contrast_exg: flo
     ``to_ground`` maps pixel-edge coordinates of the image given to the ground (m).
     Score = foreground fill of the box."""
     grounds: dict[tuple[int, int], ToGround] = {}   # to_ground on the half-pixel grid, per image size
-    seen: dict[tuple[int, int], int] = {}
 
     def ground_of(w_px: int, h_px: int) -> ToGround:
-        if (w_px, h_px) in grounds:
-            return grounds[w_px, h_px]
-        seen[w_px, h_px] = n = seen.get((w_px, h_px), 0) + 1
-        if n < TABLE_AFTER_FRAMES or w_px * h_px > TABLE_MAX_PIXELS or len(grounds) >= 4:
+        if w_px * h_px > TABLE_MAX_PIXELS:
             return to_ground
-        grounds[w_px, h_px] = on_half_pixels(to_ground, w_px, h_px)
+        if (w_px, h_px) not in grounds:
+            if len(grounds) >= TABLES_KEPT:
+                del grounds[next(iter(grounds))]      # the oldest; made again if its size returns
+            grounds[w_px, h_px] = on_half_pixels(to_ground, w_px, h_px)
         return grounds[w_px, h_px]
 
     def detect(image_bgr: np.ndarray) -> np.ndarray:
