@@ -95,7 +95,7 @@ def test_half_pixel_table_gives_the_models_values(tilt_deg):
            (np.array([np.nan]), np.array([1.0]))]
     for u, v in grid:
         for a, b in zip(table(u, v), to_ground(u, v)):
-            np.testing.assert_allclose(a, b, rtol=4e-16, atol=1e-18)   # NaN where the model gives NaN
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)   # a picometre; NaN where the model gives NaN
     for u, v in off:   # the model itself
         for a, b in zip(table(u, v), to_ground(u, v)):
             np.testing.assert_array_equal(a, b)

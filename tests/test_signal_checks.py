@@ -505,3 +505,34 @@ def test_unusable_stamps_on_the_first_and_last_frame_are_skipped_after_the_pass(
         assert k not in set(det["detections"]["frame_index"])
     assert (frames.drop(index=list(expected))["status"] == "ok").all()
     assert det["signal_checks"] == {FRAMES: {"stamp_outside_log": 1, "stamp_repeated": 1}}
+    assert len(det["detections"]) > 0
+    assert_detections_are_the_frames_boxes(path, det, CFG, skipped=set(expected))
+
+
+def assert_detections_are_the_frames_boxes(path, det: dict, cfg, skipped: set) -> None:
+    """The stage's detections table holds, frame after frame, the boxes that FrameDetector
+    gives each frame on its own (none for a skipped one), with that frame's index and stamp."""
+    from fieldeval.stages.detect import FrameDetector
+
+    dets = det["detections"]
+    assert {c: str(t) for c, t in dets.dtypes.items()} == detect.outputs["detections"].columns
+    with open_log(path) as log:
+        body = FrameDetector(cfg, camera.func(log, cfg).get("camera_info"))
+        want = [(f.index, f.stamp_ns, np.zeros((0, 5)) if f.index in skipped else body(f)[1])
+                for f in images.iter_frames(log, cfg.topics.frames)]
+    rows = [(k, stamp, *b) for k, stamp, boxes in want for b in boxes.tolist()]
+    got = list(dets.itertuples(index=False, name=None))
+    assert got == rows
+    assert det["frames"]["n_detections"].tolist() == [len(b) for _, _, b in want]
+
+
+def test_frames_without_boxes_give_an_empty_typed_detections_table(tmp_path):
+    """No frame gives a box (the area threshold above any plant): the detections table is
+    empty with its declared dtypes, and every frame has n_detections 0."""
+    path = tmp_path / "no_boxes.mcap"
+    write_mcap(path, make_tiny_log(8))
+    cfg = load_pipeline(ROOT / "pipelines" / "zhou2021.toml", {"detect.min_area_px": 10 ** 9})
+    with open_log(path) as log:
+        det = detect.func(camera.func(log, cfg), log, cfg)
+    assert len(det["detections"]) == 0 and (det["frames"]["n_detections"] == 0).all()
+    assert_detections_are_the_frames_boxes(path, det, cfg, skipped=set())

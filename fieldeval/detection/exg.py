@@ -243,9 +243,10 @@ def on_half_pixels(to_ground: ToGround, width_px: int, height_px: int) -> ToGrou
     centres of boxes with integer edges lie, and computed by ``to_ground`` elsewhere. The table
     holds ``to_ground``'s own values (computed a band of rows at a time: 0.03 s at 320 x 240),
     so a lookup gives what a call gives (to the bit here; where BLAS sums the camera rotation's
-    three products differently for a batch of another size, within an ulp), at a tenth of its
-    cost per frame. Which frames use the table depends on nothing but their size, so a replay
-    in frame workers is that of one process on any machine."""
+    three products differently for a batch of another size, within an ulp), at half its cost
+    per frame (0.06 against 0.11 ms in a profile of the 16x benchmark log). Which frames use
+    the table depends on nothing but their size, so a replay in frame workers is that of one
+    process on any machine."""
     u = np.arange(2 * width_px + 1) / 2.0
     rows = np.arange(2 * height_px + 1) / 2.0
     gx, gy = np.empty((rows.size, u.size)), np.empty((rows.size, u.size))

@@ -88,10 +88,8 @@ def event_volume_l(events: pd.DataFrame, pressure: pd.DataFrame | None, p: Actua
     starts = np.cumsum(n) - n
     i = (np.arange(int(n.sum())) - np.repeat(starts, n)).astype(float)
     start_f, stop_f = on.astype(float), off.astype(float)
-    delta, div = stop_f - start_f, (n - 1).astype(float)
-    step = delta / div
-    zero = step == 0                                                 # np.linspace's denormal branch
-    t = np.where(np.repeat(zero, n), i / np.repeat(div, n) * np.repeat(delta, n), i * np.repeat(step, n))
+    # a step of 0 (linspace's other branch, i / div * delta) is a span of 0: the same zeros
+    t = i * np.repeat((stop_f - start_f) / (n - 1), n)
     t += np.repeat(start_f, n)
     t[starts + n - 1] = stop_f
     if pressure is not None and len(pressure) > 0:
