@@ -45,8 +45,8 @@ from fieldeval import geometry  # noqa: E402
 from fieldeval.config import load_pipeline  # noqa: E402
 from fieldeval.detection import exg as D  # noqa: E402
 from fieldeval.evaluation.detection import detection_prf  # noqa: E402
+from fieldeval.frames.detector import make_detector  # noqa: E402
 from fieldeval.sections import Detect  # noqa: E402
-from fieldeval.stages.detect import make_detector  # noqa: E402
 
 W, H = 320, 240
 FX = FY = 533.33

@@ -102,7 +102,7 @@ def _run_local(tasks: Sequence[Task], jobs: int, on_done: Callable[[int, Result]
         ctx.set_forkserver_preload(["fieldeval.run"])
     else:
         ctx = multiprocessing.get_context("spawn")
-    from .stages.detect_workers import one_opencv_thread
+    from .frames.workers import one_opencv_thread
 
     order = sorted(range(len(tasks)), key=lambda i: -_size(tasks[i].log))
     with ProcessPoolExecutor(max_workers=min(jobs, len(tasks)), mp_context=ctx, initializer=one_opencv_thread) as pool:

@@ -27,6 +27,7 @@ from . import __version__
 from .config import load_pipeline
 from .errors import FieldevalError
 from .evaluation.survey_offset import disagreement
+from .frames import workers as detect_workers
 from .io import atomic_write_bytes, file_sha256, to_jsonable, write_json
 from .logs.bindings import check_bindings
 from .logs.detections import detections_topic
@@ -36,7 +37,7 @@ from .outputs import output_cache_folder, replace_folder
 from .pipeline import run_stages
 from .resources import resolve_pipeline_path, shipped_pipeline
 from .sections import Pipeline
-from .stages import STAGES, detect_workers
+from .stages import STAGES
 
 PACKAGES = ["numpy", "pandas", "pyarrow", "opencv-python-headless", "mcap", "mcap-ros2-support", "rosbags", "scipy"]
 
@@ -108,7 +109,7 @@ def run_log(log_path: str | Path, out_dir: str | Path, *, pipeline: str | None =
     (``log.damage_report()``). ``overrides`` set pipeline keys (``{"schedule.margin_m": 0.02}``)
     over the file's; they are recorded in metrics.json and manifest.json. ``keep``: files or
     folders inside ``out_dir`` that the new results must not replace (a run registry there).
-    ``frame_workers``: processes that decode and detect frames (:mod:`.stages.detect_workers`),
+    ``frame_workers``: processes that decode and detect frames (:mod:`.frames.workers`),
     and threads on which stages whose inputs are ready run at the same time
     (:func:`~fieldeval.pipeline.run_stages`); the results do not depend on it."""
     log_path = Path(log_path)
@@ -127,7 +128,7 @@ def run_log(log_path: str | Path, out_dir: str | Path, *, pipeline: str | None =
         cfg = load_pipeline(pipe_path, overrides)
         with detect_workers.frame_workers(frame_workers):
             if cfg.detect.detector != "recorded":
-                detect_workers.start_early()                           # beside the checks and the read stage
+                detect_workers.start_early(frame_workers)              # (fieldeval run starts it sooner)
             check_bindings(log, cfg.topics.to_dict(), cfg.rig.n_nozzles)   # before any stage, cached or not
             if cfg.detect.detector == "recorded":                      # the robot's own boxes: topic, type, layout
                 detections_topic(log, cfg.topics.to_dict())

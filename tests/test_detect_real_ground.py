@@ -13,6 +13,7 @@ import pytest
 from fieldeval import geometry
 from fieldeval.config import DEFAULTS
 from fieldeval.detection import exg as E
+from fieldeval.frames.detector import make_detector
 from fieldeval.logs import decode as F
 from fieldeval.sections import Detect, Pipeline
 
@@ -30,7 +31,7 @@ def downward(fx: float = 533.33, height_m: float = 0.8, w: int = 320, h: int = 2
 
 
 def detector(to_ground, **over):
-    return D.make_detector(Detect(detector="exg-otsu", **over), 1.0, to_ground)
+    return make_detector(Detect(detector="exg-otsu", **over), 1.0, to_ground)
 
 
 def noisy_soil(seed: int, exg_offset: float = 0.0, sigma: float = 7.0, w: int = 320, h: int = 240) -> np.ndarray:

@@ -18,8 +18,8 @@ from fieldeval.detection.classical import (
 from fieldeval.detection.exg import exg_otsu_detector, flat_ground
 from fieldeval.errors import FieldevalError
 from fieldeval.evaluation.detection import box_iou
+from fieldeval.frames.detector import make_detector
 from fieldeval.sections import Detect
-from fieldeval.stages.detect import make_detector
 
 
 def field_image(seed: int = 0, border_plant: bool = False):

@@ -9,13 +9,14 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import hostile
 import pytest
 from numeric import assert_runs_agree
 
+from fieldeval.frames import workers as detect_workers
 from fieldeval.run import run_log
-from fieldeval.stages import detect_workers
 
 
 @pytest.fixture(scope="module")
@@ -97,26 +98,46 @@ def test_cnn_in_frame_workers_gives_the_outputs_of_one_process(tmp_path):
 
 
 def test_the_forkserver_starts_early_and_the_workers_fork_from_it():
-    """``start_early`` (run_log calls it before the read stage) starts nothing without frame
-    workers; with them, a forkserver at once, the one the frame workers' pool forks from."""
+    """``start_early`` (``fieldeval run`` calls it first) starts nothing for one worker; for
+    more, a forkserver at once, the one the frame workers' pool forks from. A worker that has
+    detected frames has not imported pandas (its start stays cheap): no shared object of pandas
+    is mapped into it."""
     code = """
 import os
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import forkserver
-from fieldeval.stages import detect_workers as dw
+import cv2, numpy as np
+from fieldeval.config import load_pipeline
+from fieldeval.frames import workers as dw
+from fieldeval.frames.detector import FrameDetector
+from fieldeval.logs.frame import Frame
+from fieldeval.resources import resolve_pipeline_path
 
-with dw.frame_workers(1):
-    dw.start_early()
-assert forkserver._forkserver._forkserver_pid is None, "started without frame workers"
-with dw.frame_workers(2):
-    dw.start_early()
+dw.start_early(1)
+assert forkserver._forkserver._forkserver_pid is None, "started for one worker"
+dw.start_early(2)
 server = forkserver._forkserver._forkserver_pid
 assert server is not None and os.waitpid(server, os.WNOHANG) == (0, 0), "no forkserver running"
 with ProcessPoolExecutor(max_workers=2, mp_context=dw._context()) as pool:
     parents = {f.result() for f in [pool.submit(os.getppid) for _ in range(4)]}
 assert parents == {server}, (parents, server)
+
+img = np.full((480, 640, 3), (60, 90, 120), np.uint8)
+cv2.circle(img, (320, 240), 40, (40, 200, 40), -1)
+jpeg = cv2.imencode(".jpg", img)[1].tobytes()
+frames = [Frame(k, 10**9 + k * 10**8, 10**9 + k * 10**8, "jpeg", jpeg) for k in range(3)]
+camera = {"fx": 500.0, "fy": 500.0, "cx": 319.5, "cy": 239.5, "width": 640, "height": 480}
+body = FrameDetector(load_pipeline(resolve_pipeline_path("zhou2021.toml")), camera)
+with ProcessPoolExecutor(max_workers=1, mp_context=dw._context(), initializer=dw._init, initargs=(body,)) as pool:
+    rows = pool.submit(dw._work, frames).result()
+    pid = pool.submit(os.getpid).result()
+    maps = open(f"/proc/{pid}/maps").read()
+assert [r[0][5] for r in rows] == ["ok"] * 3 and all(len(r[1]) == 1 for r in rows), rows
+assert "pandas" not in maps, [ln for ln in maps.splitlines() if "pandas" in ln][:3]
 print("ok")
 """
+    if not Path("/proc/self/maps").exists():
+        pytest.skip("needs /proc (Linux) to see what a worker mapped")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
                          cwd=hostile.ROOT)
     assert res.returncode == 0 and res.stdout.strip() == "ok", res.stderr[-2000:]

@@ -24,13 +24,13 @@ from logfactory import ALL_ROLES, Event, make_tiny_log, write_mcap
 
 from fieldeval.config import load_pipeline
 from fieldeval.errors import FieldevalError
+from fieldeval.frames import workers as detect_workers
 from fieldeval.logs import images
 from fieldeval.logs.reader import open_log
 from fieldeval.logs.roles import DEFAULT_TOPICS
 from fieldeval.logs.signals import increasing_run
 from fieldeval.logs.writer import header
 from fieldeval.run import run_log
-from fieldeval.stages import detect_workers
 from fieldeval.stages.camera import camera
 from fieldeval.stages.detect import detect
 from fieldeval.stages.read import read
@@ -512,7 +512,7 @@ def test_unusable_stamps_on_the_first_and_last_frame_are_skipped_after_the_pass(
 def assert_detections_are_the_frames_boxes(path, det: dict, cfg, skipped: set) -> None:
     """The stage's detections table holds, frame after frame, the boxes that FrameDetector
     gives each frame on its own (none for a skipped one), with that frame's index and stamp."""
-    from fieldeval.stages.detect import FrameDetector
+    from fieldeval.frames.detector import FrameDetector
 
     dets = det["detections"]
     assert {c: str(t) for c, t in dets.dtypes.items()} == detect.outputs["detections"].columns

@@ -21,11 +21,12 @@ import pytest
 
 from fieldeval.config import load_pipeline
 from fieldeval.errors import FieldevalError
+from fieldeval.frames import workers as detect_workers
 from fieldeval.hydraulics import replay
 from fieldeval.io import json_bytes
 from fieldeval.pipeline import _encode, run_stages
 from fieldeval.run import run_log
-from fieldeval.stages import STAGES, detect_workers
+from fieldeval.stages import STAGES
 from fieldeval.stages.control import boom_params, events_table
 from fieldeval.stages.graph import Stage, stage
 from fieldeval.stages.volume import intervals_to_states

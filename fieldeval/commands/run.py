@@ -17,6 +17,10 @@ def _progress(log_name: str):
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    if len(args.logs) == 1 and not args.scheduler:   # its frame workers' forkserver imports beside ours
+        from ..frames.workers import start_early
+
+        start_early(args.jobs)
     from ..executors import output_dirs, run_logs
     from ..run import RunFailure, run_log
 

@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 
 from ..sections import Detect
-from . import images
+from .frame import Frame
 
 _REDUCED = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
             8: cv2.IMREAD_REDUCED_COLOR_8}
@@ -64,7 +64,7 @@ def png_size(data: bytes) -> tuple[int, int] | None:
     return int(w), int(h)
 
 
-def frame_size(frame: images.Frame) -> tuple[int, int] | None:
+def frame_size(frame: Frame) -> tuple[int, int] | None:
     """(width, height) of a frame from its header (raw images: the array), None if unknown."""
     if isinstance(frame.data, np.ndarray):
         return int(frame.data.shape[1]), int(frame.data.shape[0])
@@ -87,7 +87,7 @@ def reduction_for_width(width_px: int, detect: Detect) -> int:
     return max([k for k in (1, 2, 4, 8) if width_px / k >= detect.detect_width_px] or [1])
 
 
-def decode_frame(frame: images.Frame, reduction: int) -> np.ndarray | None:
+def decode_frame(frame: Frame, reduction: int) -> np.ndarray | None:
     """BGR image of a frame, decoded at 1/reduction size (DCT-domain for JPEG); None if
     undecodable (OpenCV errors included)."""
     try:
@@ -106,7 +106,7 @@ def decode_frame(frame: images.Frame, reduction: int) -> np.ndarray | None:
     return img
 
 
-def decode_reduction_for(frame: images.Frame | None, detect: Detect) -> int:
+def decode_reduction_for(frame: Frame | None, detect: Detect) -> int:
     """The decode reduction of one frame, from the size in its own header (1 if unknown)."""
     size = frame_size(frame) if frame is not None else None
     return reduction_for_width(size[0] if size else 0, detect)

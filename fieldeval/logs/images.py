@@ -6,27 +6,16 @@ from __future__ import annotations
 
 from array import array
 from collections.abc import Iterator
-from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
 from ..errors import FieldevalError
 from .cdr import NotPlainCdr, parse_compressed_image, parse_image
 from .fields import as_array, as_bytes, stamp_ns
+from .frame import Frame
 from .reader import Log, iso_ns
 from .roles import COMPRESSED_IMAGE, checked_topic
 from .signals import REASONS, SignalChecks, count_reasons, stamp_reasons
-
-
-@dataclass(frozen=True, slots=True)
-class Frame:
-    index: int              # 0-based, log order
-    stamp_ns: int           # header.stamp (capture time)
-    log_time_ns: int
-    encoding: str           # "jpeg" / "png" (CompressedImage) or the Image encoding ("rgb8", ...)
-    data: Any               # bytes (compressed) or a read-only HxWx3 BGR uint8 array (Image)
-    stamp_problem: str | None = None   # iter_frames(check_stamps=True): why the stamp is unusable
 
 
 def compressed_encoding(fmt: str) -> str:

@@ -13,6 +13,7 @@ import pandas as pd
 
 from .. import geometry
 from ..errors import FieldevalError
+from ..frames.detector import camera_intrinsics
 from ..sections import Pipeline
 from .graph import Output, Record, Table, stage
 
@@ -85,20 +86,6 @@ def camera_view_m(cfg: Pipeline, K: np.ndarray, width_px: int, height_px: int) -
                           "y_min_px": [-0.5], "y_max_px": [height_px - 0.5]})
     g = boxes_to_vehicle_frame(image, cfg, K).iloc[0]
     return {k: float(g[k]) for k in ("x_min_m", "x_max_m", "y_near_m", "y_far_m")}
-
-
-def camera_intrinsics(cfg: Pipeline, camera_info: dict | None) -> tuple[np.ndarray, int, int]:
-    """K and image size: ``[rig].camera_matrix`` if given, else the log's CameraInfo."""
-    rig = cfg.rig
-    if rig.camera_matrix is not None:
-        fx, fy, cx, cy = rig.camera_matrix
-        w, h = rig.image_size_px or (int(2 * cx + 1), int(2 * cy + 1))
-        return geometry.intrinsic_matrix(fx, fy, cx, cy), int(w), int(h)
-    if not camera_info:
-        raise FieldevalError("no camera intrinsics: the log has no CameraInfo message on the pipeline's "
-                             "[topics].camera_info topic and the pipeline sets no [rig].camera_matrix")
-    ci = camera_info
-    return geometry.intrinsic_matrix(ci["fx"], ci["fy"], ci["cx"], ci["cy"]), int(ci["width"]), int(ci["height"])
 
 
 def boxes_to_vehicle_frame(det: pd.DataFrame, cfg: Pipeline, K: np.ndarray) -> pd.DataFrame:

@@ -3,14 +3,15 @@
 Decoding and detection are per frame and independent, so the detect stage may hand them
 to worker processes (``fieldeval run LOG -j N``, :func:`frame_workers`). The stage's
 process reads the log and sends frames in batches of :data:`BATCH_FRAMES`; each worker
-runs the same :class:`~fieldeval.stages.detect.FrameDetector` and the results come back in
+runs the same :class:`~fieldeval.frames.detector.FrameDetector` and the results come back in
 log order, so the outputs are those of one process, byte for byte. At most
 ``2 x workers`` batches are in flight: memory does not grow with the log.
 
 Every detector can run in workers; a CNN then runs in each on ``[detect].threads`` torch
 threads, and the workers send back ExG's verdict per frame for the stage's domain watch.
-Workers fork from a forkserver that has imported the detect stage; :func:`start_early`
-starts it at the beginning of a run, so that its import overlaps the read stage.
+Workers fork from a forkserver that has imported :mod:`fieldeval.frames.detector` (numpy, OpenCV
+and the detectors; not pandas, not the log readers: about 0.3 s); :func:`start_early` starts it
+when ``fieldeval run`` starts, so that its import overlaps the run's own.
 The number of workers is a property of the run, not of the pipeline: it never enters a
 cache key.
 """
@@ -71,16 +72,16 @@ def _batches(frames: Iterable, size: int) -> Iterator[list]:
 def _context():
     if "forkserver" in multiprocessing.get_all_start_methods():
         ctx = multiprocessing.get_context("forkserver")
-        ctx.set_forkserver_preload(["fieldeval.stages.detect"])
+        ctx.set_forkserver_preload(["fieldeval.frames.detector"])
         return ctx
     return multiprocessing.get_context("spawn")
 
 
-def start_early() -> None:
-    """Start the forkserver that the frame workers fork from, now, when this run has frame
-    workers: it imports the detect stage (about 1.5 s of CPU) on another core while this
-    process reads the log, instead of after. Returns at once; a server already running is kept."""
-    if _WORKERS.get() > 1 and "forkserver" in multiprocessing.get_all_start_methods():
+def start_early(workers: int) -> None:
+    """Start the forkserver that ``workers`` (> 1) frame workers fork from, now: its import
+    then runs on another core while this process imports and checks the log. Returns at once;
+    a server already running is kept; with one worker it starts nothing."""
+    if workers > 1 and "forkserver" in multiprocessing.get_all_start_methods():
         from multiprocessing import forkserver
 
         _context()
