@@ -208,7 +208,7 @@ def test_readers_batch_and_per_message_paths_give_equal_tables(tmp_path, monkeyp
     assert fast["stains"]["y_end_m"].tolist() == [0.75]
 
 
-def test_the_signals_come_from_the_check_at_open_without_a_pass_of_their_own(tmp_path, monkeypatch):
+def test_a_reader_decodes_each_topic_once_and_reads_the_log_in_one_pass(tmp_path, monkeypatch):
     path = tmp_path / "hand.mcap"
     hand_log(path)
     with open_log(path) as log:
@@ -223,17 +223,20 @@ def test_the_signals_come_from_the_check_at_open_without_a_pass_of_their_own(tmp
         signals.read_wheels(log)
         signals.read_pressure(log)
         signals.read_pump(log)
-        assert passes == []                                # kept when the log opened
+        assert len(passes) == 1 and "/boom/pressure" in passes[0]
         signals.read_pressure(log)                         # a second read of a topic: its own pass
-        assert passes == [("/boom/pressure",)]
+        assert passes[-1] == ("/boom/pressure",)
         t, raw = fields.topic_payloads(log, "/pump/command")
         assert len(t) == len(raw) == 40 and all(isinstance(b, bytes) for b in raw)
 
 
-def test_camera_info_the_same_kept_at_open_and_read_lazily():
+def test_camera_info_the_same_with_and_without_the_read_ahead():
     path = SAMPLES / "zhou2021_E2.mcap"
     with open_log(path) as log:
-        kept = signals.read_camera_info(log)                   # from the messages kept at open
-        assert log.kept_at_open("/camera/camera_info") is None
-        lazy = signals.read_camera_info(log)                   # none kept now: up to the first message
-    assert kept == lazy and kept["width"] == 320 and kept["fx"] > 0
+        alone = signals.read_camera_info(log)                  # lazy: up to the first message
+    with open_log(path) as log:
+        signals.read_pressure(log)                             # reads ahead, camera_info included
+        assert fields._READ_AHEAD[log].get("/camera/camera_info")
+        after = signals.read_camera_info(log)
+        assert "/camera/camera_info" not in fields._READ_AHEAD[log]
+    assert after == alone and alone["width"] == 320 and alone["fx"] > 0

@@ -293,39 +293,6 @@ def test_log_time_order_matches_mcap_library_on_overlapping_chunks(tmp_path):
         assert sub == [r for r in ref if r[0] in ("/p1", "/p2")]
 
 
-def test_the_signals_kept_at_open_are_what_a_pass_over_the_chunks_reads(tmp_path):
-    """An MCAP log copies the messages of its signal and ground-truth channels out of the
-    chunks while it checks them at open (``kept_at_open``: the read stage's one pass). Topic
-    by topic they are what ``raw_messages`` reads, in its order: on chunks that overlap in
-    time with many ties, and on a log with a damaged chunk opened with salvage (that chunk's
-    messages in neither). Frames are not kept; a topic is handed out once."""
-    import hostile
-
-    from fieldeval.logs.writer import McapLogWriter, header
-
-    rng = np.random.default_rng(11)
-    path = tmp_path / "overlap.mcap"
-    with McapLogWriter(path, chunk_size=2048) as w:
-        for k in range(600):
-            t = T0_NS + int(rng.integers(0, 300)) * 1_000_000
-            w.write(f"/p{k % 3}", "sensor_msgs/msg/FluidPressure",
-                    {"header": header(t), "fluid_pressure": float(k), "variance": 0.0}, t)
-    damaged = hostile.damage_chunk(hostile.short_base(tmp_path / "base.mcap", seconds=4.0), tmp_path / "damaged.mcap", 2)
-    for log_path, salvage in ((path, False), (damaged.path, True)):
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", LogDamageWarning)
-            with open_log(log_path, salvage=salvage) as log:
-                kept = {topic: log.kept_at_open(topic) for topic in log.topics()}
-                for topic, got in kept.items():
-                    if log.topics()[topic].msgtype in roles.ROLE_TYPES["frames"]:
-                        assert got is None, topic
-                        continue
-                    ref = [(t, bytes(p)) for _, t, p in log.raw_messages([topic])]
-                    assert got is not None and list(zip(*got)) == ref and ref, topic
-                    assert log.kept_at_open(topic) is None                      # handed out once
-    assert sum(damaged.dropped.values()) > 0 and "/boom/pressure" in damaged.dropped
-
-
 def test_header_stamps_that_go_back_are_dropped_and_counted(tmp_path):
     """Sample time is header.stamp; a sample whose stamp goes back (or repeats) against the
     ones before it in log order is a sensor fault: dropped, and counted per reason."""

@@ -4,6 +4,7 @@ arrays and ROS 1 field names such as ``K``; the readers use these helpers to get
 
 from __future__ import annotations
 
+import weakref
 from array import array
 from typing import Any
 
@@ -32,19 +33,53 @@ def first_field(msg, *names):
     raise AttributeError(f"message has none of the fields {names}")
 
 
+#: Per open MCAP log: the payloads read ahead by :func:`topic_payloads`, handed out once each.
+_READ_AHEAD: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _read_ahead_topics(log: Log, topic: str) -> list[str]:
+    """``topic`` and the log's other signal and ground-truth topics (the role defaults but
+    frames, with the types their roles read): what the read stage takes, in one pass."""
+    from .roles import DEFAULT_TOPICS, ROLE_TYPES
+
+    known = log.topics()
+    out = [topic]
+    for role, t in DEFAULT_TOPICS.items():
+        if role != "frames" and t != topic and t in known and known[t].msgtype in ROLE_TYPES[role]:
+            out.append(t)
+    return out
+
+
 def topic_payloads(log: Log, topic: str) -> tuple[list[int], list[bytes]]:
-    """(log times, serialized payloads) of every message of ``topic``, in log order: those an
-    MCAP log copied out when it opened (its signal and ground-truth topics, from the check
-    of every chunk: :meth:`~fieldeval.logs.reader.Log.kept_at_open`, handed out once), else
-    read in a pass over the topic alone."""
-    kept = log.kept_at_open(topic)
-    if kept is not None:
-        return kept
+    """(log times, serialized payloads) of every message of ``topic``, in log order. For an
+    MCAP log the first call reads the payloads of all its signal and ground-truth topics in
+    one pass over the chunks (each pass decompresses every chunk that holds any of them, the
+    frames' chunks too), copies them out (a few bytes each) and hands each topic out once;
+    other calls read their topic alone."""
+    ahead = _READ_AHEAD.get(log)
+    if ahead is not None and topic in ahead:
+        return ahead.pop(topic)
+    if ahead is None and getattr(log, "format", None) == "mcap":
+        wanted = _read_ahead_topics(log, topic)
+        got: dict[str, tuple[list[int], list[bytes]]] = {t: ([], []) for t in wanted}
+        for name, t, payload in log.raw_messages(wanted):
+            times, payloads = got[name]
+            times.append(t)
+            payloads.append(bytes(payload))
+        _READ_AHEAD[log] = got
+        return got.pop(topic)
     times, payloads = [], []
     for _, t, payload in log.raw_messages([topic]):
         times.append(t)
         payloads.append(bytes(payload))
     return times, payloads
+
+
+def read_ahead(log: Log, topic: str) -> tuple[list[int], list[bytes]] | None:
+    """The payloads of ``topic`` that :func:`topic_payloads` read ahead and did not hand out
+    yet (handed out now), else None; reads nothing."""
+    ahead = _READ_AHEAD.get(log)
+    return ahead.pop(topic) if ahead is not None and topic in ahead else None
 
 
 def each_message(log: Log, topic: str, fn, payloads: tuple[list[int], list] | None = None) -> None:

@@ -35,7 +35,7 @@ import numpy as np
 from ..errors import FieldevalError
 from .damage import damage_report_of, describe_damage, empty_damage_report, iso_ns, short_reason, stop_message
 from .mcap_index import MAGIC, Damage, McapIndex, Unit, UnitError, index_by_scan, index_from_summary
-from .salvage import in_read_order, iter_messages, message_index_counts, verify
+from .salvage import iter_messages, message_index_counts, verify
 
 ROS1_MAGIC = b"#ROSBAG V2.0\n"
 SQLITE_MAGIC = b"SQLite format 3\x00"
@@ -98,13 +98,6 @@ class Log:
         """Decode one payload of ``topic``; FieldevalError naming topic and log time."""
         raise NotImplementedError
 
-    def kept_at_open(self, topic: str) -> tuple[list[int], list[bytes]] | None:
-        """(log times, payloads) of every message of ``topic``, in the order of
-        :meth:`raw_messages`, if the log copied them out when it opened (handed out once:
-        a second call gives None), else None. Only an MCAP log keeps any: those of its signal
-        and ground-truth topics, from the check of every chunk at open."""
-        return None
-
     def field_definitions(self, topic: str) -> dict[str, Any]:
         """rosbags' field definitions of ``topic``'s type and the types it uses, as the log defines
         them (MCAP schema, bag connection record) over the standard ROS types."""
@@ -159,16 +152,6 @@ class Log:
 # MCAP
 
 
-def _signal_channels(index: McapIndex) -> set[int]:
-    """Channels whose type a role other than the frames reads (``roles.ROLE_TYPES``): the
-    signals and the ground truth, small messages that the read stage reads every one of."""
-    from .roles import ROLE_TYPES  # roles builds on this module
-
-    types = {t for role, names in ROLE_TYPES.items() if role != "frames" for t in names}
-    return {cid for cid, ch in index.channels.items()
-            if (schema := index.schemas.get(ch.schema_id)) is not None and normalize_msgtype(schema.name) in types}
-
-
 class McapLog(Log):
     format = "mcap"
 
@@ -180,16 +163,12 @@ class McapLog(Log):
         self._damage: dict[int, Damage] = {}
         self._decoders: dict[str, Any] = {}       # topic -> decode function
         self._factory = None
-        self._kept: dict[str, tuple[list[int], list[bytes]]] = {}
         try:
-            index, kept = self._index_and_verify()
+            index = self._index_and_verify()
             self._index = index
             self._topic_channels: dict[str, list[int]] = {}
             for cid in sorted(index.channels):
                 self._topic_channels.setdefault(index.channels[cid].topic, []).append(cid)
-            if kept is not None:
-                self._kept = {topic: in_read_order(kept[c] for c in cids)
-                              for topic, cids in self._topic_channels.items() if all(c in kept for c in cids)}
             self._report = damage_report_of(index, self.size_bytes)
             if self._report["damaged"] and not salvage:
                 raise FieldevalError(stop_message(self.path, self._report,
@@ -206,21 +185,19 @@ class McapLog(Log):
                           + "; ".join(self._report["reasons"]), LogDamageWarning, stacklevel=3)
 
     # -- indexing ---------------------------------------------------------------------
-    def _index_and_verify(self) -> tuple[McapIndex, dict | None]:
+    def _index_and_verify(self) -> McapIndex:
         """Index from the summary, else by a scan of record headers; then load every chunk
-        once (CRC, counts, times), so that all damage is known before anything is read,
-        copying out the messages of the signal and ground-truth channels on the way
-        (:meth:`kept_at_open`)."""
+        once (CRC, counts, times), so that all damage is known before anything is read."""
         try:
             index = index_from_summary(self._file, self.size_bytes)
             if index is None:
                 index = index_by_scan(self._file, self.size_bytes)
-            kept = verify(self._file, index, self.size_bytes, keep=_signal_channels(index))
+            verify(self._file, index, self.size_bytes)
         except UnitError as exc:
             raise FieldevalError(f"log {self.path}: not a readable MCAP file ({exc})") from None
         except OSError as exc:
             raise FieldevalError(f"log {self.path}: cannot be read ({exc.strerror or exc})") from None
-        return index, kept
+        return index
 
     def damage_report(self) -> dict[str, Any]:
         return copy.deepcopy(self._report)
@@ -304,9 +281,6 @@ class McapLog(Log):
             if ch is None:
                 continue        # a message on a channel the index does not know: unusable
             yield ch.topic, t, payload
-
-    def kept_at_open(self, topic):
-        return self._kept.pop(topic, None)
 
     def decode(self, topic, payload, log_time_ns):
         dec = self._decoders.get(topic)

@@ -14,9 +14,7 @@ be known.
 
 Messages come out in log-time order with ties broken by file position, through a heap
 that holds at most the chunks that overlap in time (usually one): constant memory.
-Payloads are ``memoryview`` slices of the decompressed chunk, never copied; only
-:func:`verify` copies out the messages of the channels its caller keeps (the signals, which
-the read stage reads in full anyway), so that they need no pass of their own.
+Payloads are ``memoryview`` slices of the decompressed chunk, never copied.
 """
 
 from __future__ import annotations
@@ -26,11 +24,10 @@ import io
 import struct
 import zlib
 from array import array
-from collections.abc import Callable, Container, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import IO
 
-import numpy as np
 from mcap.data_stream import ReadDataStream
 from mcap.records import Channel, Schema
 
@@ -207,23 +204,6 @@ def iter_messages(f: IO[bytes], units: Iterable[Unit], channel_ids: set[int] | N
 
 
 @dataclass
-class Kept:
-    """Messages of one channel copied out of the units: log times, offsets of their units,
-    positions in them, payloads (a unit's own walk leaves ``offsets`` empty)."""
-
-    times: array = field(default_factory=lambda: array("q"))
-    offsets: array = field(default_factory=lambda: array("q"))
-    positions: array = field(default_factory=lambda: array("q"))
-    payloads: list[bytes] = field(default_factory=list)
-
-    def add(self, other: Kept, unit_offset: int) -> None:
-        self.times.extend(other.times)
-        self.offsets.extend(array("q", [unit_offset]) * len(other.times))
-        self.positions.extend(other.positions)
-        self.payloads.extend(other.payloads)
-
-
-@dataclass
 class UnitContent:
     """What a unit's records hold: messages per channel and their log times, the log-time
     span, and the schema / channel records found among them."""
@@ -235,13 +215,11 @@ class UnitContent:
     schemas: list[Schema] = field(default_factory=list)
     channels: list[Channel] = field(default_factory=list)
     complete: bool = True      # False: parsing stopped at a malformed record
-    kept: dict[int, Kept] = field(default_factory=dict)    # channel id -> its kept messages (unit offset 0)
 
 
-def unit_content(data: memoryview, partial: bool = False, keep: Container[int] = ()) -> UnitContent:
-    """Walk the records of a unit, copying out the payloads of the channels in ``keep``.
-    ``partial``: stop quietly at the first malformed or cut-off record (``complete`` False)
-    instead of raising UnitError."""
+def unit_content(data: memoryview, partial: bool = False) -> UnitContent:
+    """Walk the records of a unit. ``partial``: stop quietly at the first malformed or
+    cut-off record (``complete`` False) instead of raising UnitError."""
     out = UnitContent()
     pos, n = 0, len(data)
     times = out.times
@@ -262,11 +240,6 @@ def unit_content(data: memoryview, partial: bool = False, keep: Container[int] =
                 if cid not in times:
                     times[cid] = array("q")
                 times[cid].append(t)
-                if cid in keep:
-                    k = out.kept.get(cid) or out.kept.setdefault(cid, Kept())
-                    k.times.append(t)
-                    k.positions.append(pos)
-                    k.payloads.append(bytes(data[pos + 9 + MSG.size:end]))
                 lo = t if lo is None or t < lo else lo
                 hi = t if hi is None or t > hi else hi
             elif op in (OP_CHANNEL, OP_SCHEMA):
@@ -327,24 +300,18 @@ def partial_unit_records(f: IO[bytes], offset: int, size: int) -> memoryview:
     return memoryview(bytes(out[:usize]))
 
 
-def verify(f: IO[bytes], index: McapIndex, size: int, keep: Container[int] = ()) -> dict[int, Kept] | None:
+def verify(f: IO[bytes], index: McapIndex, size: int) -> None:
     """Load every unit of ``index`` once (length checks, decompression, CRC) and walk its
     records: good units get exact per-channel counts and log-time spans, schema and channel
     records inside chunks join the index, damaged units move to ``index.damage`` (exact lost
     counts from their message-index records when present, else a lower bound from the
     records that still parse). ``index.channel_counts``, ``start_ns`` and ``end_ns`` then
-    describe what can be read.
-
-    Returns the messages of the channels in ``keep`` (those of the good units, copied out:
-    the read stage reads every one of them, so one pass serves both; :func:`in_read_order`
-    puts them in the order of :func:`iter_messages`), None when ``keep`` is empty.
-    """
+    describe what can be read."""
     good: list[Unit] = []
     damaged: list[tuple[Unit, str]] = []
-    kept: dict[int, Kept] = {}
     for unit in index.units:
         try:
-            content = unit_content(unit_records(f, unit), keep=keep)
+            content = unit_content(unit_records(f, unit))
         except UnitError as exc:
             damaged.append((unit, str(exc)))
             continue
@@ -359,9 +326,6 @@ def verify(f: IO[bytes], index: McapIndex, size: int, keep: Container[int] = ())
         if content.counts:
             unit.start_ns, unit.end_ns = content.start_ns, content.end_ns
             good.append(unit)
-        for cid, k in content.kept.items():
-            into = kept.get(cid) or kept.setdefault(cid, Kept())
-            into.add(k, unit.offset)
     for unit, reason in damaged:
         index.damage.append(_unit_damage(f, index, unit, reason, size))
     index.damage = [_cut_damage(f, index, d, size) if d.to_end_of_file else d for d in index.damage]
@@ -375,19 +339,6 @@ def verify(f: IO[bytes], index: McapIndex, size: int, keep: Container[int] = ())
     index.channel_counts = counts
     index.start_ns = min((u.start_ns for u in good), default=None)
     index.end_ns = max((u.end_ns for u in good), default=None)
-    return {cid: kept.get(cid, Kept()) for cid in keep} if keep else None
-
-
-def in_read_order(parts: Iterable[Kept]) -> tuple[list[int], list[bytes]]:
-    """(log times, payloads) of the kept messages of one or more channels (a topic), merged
-    in the order of :func:`iter_messages`: log time, then unit offset, then position."""
-    parts = list(parts)
-    t = np.concatenate([np.frombuffer(k.times, np.int64) for k in parts] + [np.zeros(0, np.int64)])
-    off = np.concatenate([np.frombuffer(k.offsets, np.int64) for k in parts] + [np.zeros(0, np.int64)])
-    pos = np.concatenate([np.frombuffer(k.positions, np.int64) for k in parts] + [np.zeros(0, np.int64)])
-    payloads = [p for k in parts for p in k.payloads]
-    order = np.lexsort((pos, off, t))
-    return t[order].tolist(), [payloads[i] for i in order]
 
 
 def _harvest(index: McapIndex, content: UnitContent, offset: int) -> None:

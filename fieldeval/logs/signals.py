@@ -26,7 +26,7 @@ import pandas as pd
 
 from ..errors import FieldevalError
 from . import cdr
-from .fields import as_array, each_message, first_field, stamp_ns, topic_payloads, typed_table, where_in_log
+from .fields import as_array, each_message, first_field, read_ahead, stamp_ns, topic_payloads, typed_table, where_in_log
 from .reader import Log, iso_ns
 from .roles import checked_topic
 
@@ -224,7 +224,7 @@ def read_camera_info(log: Log, topic: str | None = None) -> dict[str, Any]:
     distortion_model, distortion_coeffs, frame_id, stamp_ns. Intrinsics that cannot be a
     camera (fx <= 0, a NaN, an empty image) are a FieldevalError naming topic and time."""
     topic = checked_topic(log, topic, "camera_info")
-    ahead = log.kept_at_open(topic)                    # copied out when the log opened, or
+    ahead = read_ahead(log, topic)                     # already read with the other signals, or
     first = ((t, log.decode(topic, p, t)) for t, p in zip(*ahead)) if ahead else \
         ((t, msg) for _, t, msg in log.messages([topic]))      # read up to the first message only
     for t, msg in first:
