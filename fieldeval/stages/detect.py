@@ -3,8 +3,9 @@
 The detectors live in :mod:`fieldeval.detection` (the classical ExG-Otsu one in
 :mod:`fieldeval.detection.exg`, the improved one in :mod:`~fieldeval.detection.classical`, the
 CNN in :mod:`~fieldeval.detection.detectors`); frames are sized and decoded by
-:mod:`fieldeval.logs.decode`. This stage picks the detector of ``[detect]``, gives it the
-camera model, and converts its boxes (pixel edges of the image it was given) to the camera
+:mod:`fieldeval.logs.decode`. The body that runs for each frame, here or in a frame worker
+(:mod:`fieldeval.frames.detector`), picks the detector of ``[detect]``, gives it the camera
+model, and converts its boxes (pixel edges of the image it was given) to the camera
 model's convention, where pixel centres sit at integers, at full resolution:
 ``u = r * edge - 0.5`` for a decode reduction r. Frames that do not decode, or whose header
 announces more pixels than :data:`~fieldeval.logs.decode.MAX_SIDE_PX` /
