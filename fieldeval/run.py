@@ -27,7 +27,7 @@ from . import __version__
 from .config import load_pipeline
 from .errors import FieldevalError
 from .evaluation.survey_offset import disagreement
-from .frames import workers as detect_workers
+from .frames import workers
 from .io import atomic_write_bytes, file_sha256, to_jsonable, write_json
 from .logs.bindings import check_bindings
 from .logs.detections import detections_topic
@@ -126,9 +126,9 @@ def run_log(log_path: str | Path, out_dir: str | Path, *, pipeline: str | None =
     with open_log(log_path, salvage=salvage) as log:
         pipe_path = pipeline_for_log(log, pipeline)
         cfg = load_pipeline(pipe_path, overrides)
-        with detect_workers.frame_workers(frame_workers):
+        with workers.frame_workers(frame_workers):
             if cfg.detect.detector != "recorded":
-                detect_workers.start_early(frame_workers)              # (fieldeval run starts it sooner)
+                workers.start_early(frame_workers)              # (fieldeval run starts it sooner)
             check_bindings(log, cfg.topics.to_dict(), cfg.rig.n_nozzles)   # before any stage, cached or not
             if cfg.detect.detector == "recorded":                      # the robot's own boxes: topic, type, layout
                 detections_topic(log, cfg.topics.to_dict())

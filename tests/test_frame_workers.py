@@ -15,7 +15,7 @@ import hostile
 import pytest
 from numeric import assert_runs_agree
 
-from fieldeval.frames import workers as detect_workers
+from fieldeval.frames import workers
 from fieldeval.run import run_log
 
 
@@ -76,16 +76,16 @@ def same_bytes(a, b) -> bool:
 
 
 def test_batches_keep_log_order_and_cover_every_frame():
-    batches = list(detect_workers._batches(range(37), 16))
+    batches = list(workers._batches(range(37), 16))
     assert [len(b) for b in batches] == [16, 16, 5]
     assert [x for b in batches for x in b] == list(range(37))
 
 
 def test_frame_workers_setting_is_scoped():
-    assert detect_workers._WORKERS.get() == 1
-    with detect_workers.frame_workers(3):
-        assert detect_workers._WORKERS.get() == 3
-    assert detect_workers._WORKERS.get() == 1
+    assert workers._WORKERS.get() == 1
+    with workers.frame_workers(3):
+        assert workers._WORKERS.get() == 3
+    assert workers._WORKERS.get() == 1
 
 
 def test_cnn_in_frame_workers_gives_the_outputs_of_one_process(tmp_path):

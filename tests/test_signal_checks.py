@@ -24,7 +24,7 @@ from logfactory import ALL_ROLES, Event, make_tiny_log, write_mcap
 
 from fieldeval.config import load_pipeline
 from fieldeval.errors import FieldevalError
-from fieldeval.frames import workers as detect_workers
+from fieldeval.frames import workers
 from fieldeval.logs import images
 from fieldeval.logs.reader import open_log
 from fieldeval.logs.roles import DEFAULT_TOPICS
@@ -494,7 +494,7 @@ def test_unusable_stamps_on_the_first_and_last_frame_are_skipped_after_the_pass(
     _restamp(ev[-1], _stamp_of(ev[-2]))
     path = tmp_path / "edges.mcap"
     write_mcap(path, tiny)
-    with open_log(path) as log, detect_workers.frame_workers(jobs):
+    with open_log(path) as log, workers.frame_workers(jobs):
         expected = images.frame_stamp_problems(log)
         det = detect.func(camera.func(log, CFG), log, CFG)
     last = len(ev) - 1

@@ -21,7 +21,7 @@ import pytest
 
 from fieldeval.config import load_pipeline
 from fieldeval.errors import FieldevalError
-from fieldeval.frames import workers as detect_workers
+from fieldeval.frames import workers
 from fieldeval.hydraulics import replay
 from fieldeval.io import json_bytes
 from fieldeval.pipeline import _encode, run_stages
@@ -161,10 +161,10 @@ def test_stages_see_the_frame_workers_setting_of_the_run():
 
     def look(name):
         def body():
-            seen[name] = detect_workers._WORKERS.get()
+            seen[name] = workers._WORKERS.get()
         return body
     tr = Trace()
-    with detect_workers.frame_workers(3):
+    with workers.frame_workers(3):
         run([tr.node("a"), tr.node("b", "a", body=look("b")), tr.node("c", "a", body=look("c"))], threads=2)
     assert seen == {"b": 3, "c": 3}
 
