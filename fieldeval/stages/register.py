@@ -34,62 +34,77 @@ def associate(gd: pd.DataFrame, match_distance_m: float, min_overlap: float = 0.
     the smaller area >= ``min_overlap``: a box cut by the image border is part of the whole
     plant) or, failing that, whose last centre is within ``match_distance_m``. Plants do
     not move, so boxes are compared in the odometry frame. Greedy by best score; ties by
-    input order, so the result is deterministic.
+    input order, so the result is deterministic. A box with a coordinate that is not finite
+    (a detection outside the odometry's span) starts a track of its own and is never joined.
+
+    Only the pairs whose boxes lie within reach of each other along track are scored: the
+    others score 0, so the work per frame grows with the detections in it, not with the
+    plants seen so far. The few pairs of a frame are scored in Python floats, the same
+    IEEE-754 operations in the same order as numpy's (only the distance is numpy's hypot).
     """
     box = gd[["x_min_m", "x_max_m", "s_near_m", "s_far_m"]].to_numpy(float)
     area = np.maximum((box[:, 1] - box[:, 0]) * (box[:, 3] - box[:, 2]), 1e-12)
-    centre = np.column_stack([(box[:, 0] + box[:, 1]) / 2, (box[:, 2] + box[:, 3]) / 2])
-    track = np.full(len(gd), -1, dtype=np.int64)
-    last = np.empty(len(gd), np.int64)  # detection index of each track's latest observation
-    n_tracks = 0
     s_lo, s_hi = np.minimum(box[:, 2], box[:, 3]), np.maximum(box[:, 2], box[:, 3])
-    reach = max(float(match_distance_m), 0.0) + 1e-6   # + 1 um: rounding of the centre distance
-    lo_edge, hi_edge = box[:, [0, 2]], box[:, [1, 3]]                  # (x_min, s_near), (x_max, s_far)
+    rows = [r.tolist() for r in (*box.T, area, (box[:, 0] + box[:, 1]) / 2, (box[:, 2] + box[:, 3]) / 2)]
+    ok, lo_l, hi_l = np.isfinite(box).all(axis=1).tolist(), s_lo.tolist(), s_hi.tolist()
+    xl_l, xh_l = np.minimum(box[:, 0], box[:, 1]).tolist(), np.maximum(box[:, 0], box[:, 1]).tolist()
+    reach = max(float(match_distance_m), 0.0) + 1e-6 if min_overlap > 0 else np.inf  # + 1 um: rounding
+    track = [-1] * len(gd)
+    last: list[int] = []                               # detection index of each track's latest observation
+    t_lo, t_hi = np.full(len(gd), np.inf), np.full(len(gd), -np.inf)   # its s range (never in reach: empty)
     for _, idx in gd.groupby("frame_index", sort=True).indices.items():
-        idx = np.sort(idx)
-        if n_tracks:
-            cand = _candidates(last[:n_tracks], idx, s_lo, s_hi, reach, min_overlap)
-            lb = last[cand]
-            # intersection along x and along track at once: (detections, tracks, 2)
-            inter = np.clip(np.minimum(hi_edge[idx, None], hi_edge[None, lb]) - np.maximum(lo_edge[idx, None], lo_edge[None, lb]),
-                            0, None)
-            overlap = inter[..., 0] * inter[..., 1] / np.minimum(area[idx, None], area[None, lb])
-            d = centre[idx, None] - centre[None, lb]
-            dist = np.hypot(d[..., 0], d[..., 1])
-            near = np.where(dist < match_distance_m, 1.0 - dist / match_distance_m, 0.0)
-            score = np.where(overlap >= min_overlap, 1.0 + overlap, near)
-            i_s, j_s = np.nonzero(score > 0)
-            pairs = sorted(zip((-score[i_s, j_s]).tolist(), i_s.tolist(), cand[j_s].tolist()))
-            used_det, used_track = set(), set()
-            for _, i, j in pairs:
-                if i in used_det or j in used_track:
-                    continue
-                used_det.add(i)
-                used_track.add(j)
-                track[idx[i]] = j
-                last[j] = idx[i]
+        idx = np.sort(idx).tolist()
+        # (position, its s and x range widened by the reach) of the frame's matchable detections
+        mine = [(i, lo_l[k] - reach, hi_l[k] + reach, xl_l[k] - reach, xh_l[k] + reach) for i, k in enumerate(idx) if ok[k]]
+        pairs = []
+        if mine and last:
+            cand = np.flatnonzero((t_hi[:len(last)] >= min(m[1] for m in mine))
+                                  & (t_lo[:len(last)] <= max(m[2] for m in mine))).tolist()
+            for j in cand:
+                b = last[j]
+                bl, bh, bxl, bxh = lo_l[b], hi_l[b], xl_l[b], xh_l[b]
+                pairs += [(i, j) for i, lo, hi, xl, xh in mine if bh >= lo and bl <= hi and bxh >= xl and bxl <= xh]
+        used_det, used_track = set(), set()
+        for _, i, j in sorted(_scored_pairs(pairs, idx, last, rows, match_distance_m, min_overlap)):
+            if i in used_det or j in used_track:
+                continue
+            used_det.add(i)
+            used_track.add(j)
+            track[idx[i]] = j
+            last[j] = idx[i]
         for k in idx:
             if track[k] < 0:
-                track[k] = n_tracks
-                last[n_tracks] = k
-                n_tracks += 1
-    return track
+                track[k] = len(last)
+                last.append(k)
+        for k in idx:
+            if ok[k]:
+                t_lo[track[k]], t_hi[track[k]] = lo_l[k], hi_l[k]
+    return np.array(track, dtype=np.int64)
 
 
-def _candidates(last: np.ndarray, idx: np.ndarray, s_lo: np.ndarray, s_hi: np.ndarray, reach_m: float,
-                min_overlap: float) -> np.ndarray:
-    """The tracks (ascending) that a detection of this frame could join: those whose last box
-    reaches along track within ``reach_m`` of the frame's detections. A box that overlaps a
-    detection's, or a centre nearer than the match distance, lies there; the others score 0,
-    so leaving them out changes no match, and the work per frame no longer grows with the
-    number of plants seen so far. Every track where ``min_overlap`` <= 0 (any box scores)."""
-    if not min_overlap > 0:
-        return np.arange(last.size)
-    lo, hi = s_lo[idx], s_hi[idx]
-    fin = np.isfinite(lo) & np.isfinite(hi)
-    if not fin.any():
-        return np.zeros(0, np.int64)
-    return np.flatnonzero((s_hi[last] >= lo[fin].min() - reach_m) & (s_lo[last] <= hi[fin].max() + reach_m))
+def _scored_pairs(pairs: list[tuple[int, int]], idx: list[int], last: list[int], rows: list[list[float]],
+                  match_distance_m: float, min_overlap: float) -> list[tuple[float, int, int]]:
+    """(-score, position in ``idx``, track) of the pairs that score above 0: 1 + overlap
+    (intersection over the smaller area) where that is >= ``min_overlap``, else
+    1 - distance / ``match_distance_m`` for centres nearer than that."""
+    x0, x1, s0, s1, area, cx, cy = rows
+    scored, apart = [], []
+    for i, j in pairs:
+        a, b = idx[i], last[j]
+        # numpy's minimum / maximum (a <= b -> a), which no NaN reaches here: (a, b) finite
+        ix = (x1[a] if x1[a] <= x1[b] else x1[b]) - (x0[a] if x0[a] >= x0[b] else x0[b])
+        iy = (s1[a] if s1[a] <= s1[b] else s1[b]) - (s0[a] if s0[a] >= s0[b] else s0[b])
+        overlap = (ix if ix >= 0.0 else 0.0) * (iy if iy >= 0.0 else 0.0) / (area[a] if area[a] <= area[b] else area[b])
+        if overlap >= min_overlap:
+            scored.append((-(1.0 + overlap), i, j))
+        else:
+            apart.append((i, j, cx[a] - cx[b], cy[a] - cy[b]))
+    if apart:
+        dist = np.hypot([p[2] for p in apart], [p[3] for p in apart]).tolist()
+        for (i, j, _, _), r in zip(apart, dist):
+            if r < match_distance_m and 1.0 - r / match_distance_m > 0:
+                scored.append((-(1.0 - r / match_distance_m), i, j))
+    return scored
 
 
 def group_median(values: np.ndarray, group: np.ndarray, n_groups: int) -> np.ndarray:

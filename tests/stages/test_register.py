@@ -44,6 +44,14 @@ def test_one_detection_per_track_best_overlap_wins(make_detections):
     assert associate(gd, match_distance_m=0.05).tolist() == [0, 1, 0]
 
 
+def test_a_box_outside_the_odometry_is_a_track_of_its_own(make_detections):
+    # frame 1: a box with no position along track (NaN: before the encoder's first stamp) and an
+    # infinite one neither join the plant of frame 0 nor take its place; frame 2 joins it again
+    gd = make_detections([(0, 0.0, 0.1, 0.00, 0.10), (1, 0.0, 0.1, np.nan, np.nan), (1, 0.0, 0.1, 0.0, np.inf),
+                          (2, 0.0, 0.1, 0.01, 0.11), (3, 0.0, 0.1, np.nan, 0.11)])
+    assert associate(gd, match_distance_m=0.05).tolist() == [0, 1, 2, 0, 3]
+
+
 def test_ties_go_to_the_first_detection_in_input_order(make_detections):
     gd = make_detections([(0, 0.0, 0.1, 0.0, 0.1), (1, 0.0, 0.1, 0.0, 0.1), (1, 0.0, 0.1, 0.0, 0.1)])
     assert associate(gd, match_distance_m=0.05).tolist() == [0, 0, 1]
