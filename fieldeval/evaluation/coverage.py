@@ -68,28 +68,41 @@ def plant_coverage(plants: pd.DataFrame, boom_t_ns: np.ndarray, boom_y_m: np.nda
     return _table(plants, reason)
 
 
+#: Plants whose frames are tested together in :func:`_fully_seen` (bounds its memory).
+_PLANTS_PER_BLOCK = 1024
+
+
 def _fully_seen(plants: pd.DataFrame, frame_y_m: np.ndarray, frame_x_m: np.ndarray, camera: dict) -> np.ndarray:
     """True for each plant whose four ground corners all project inside the image of at
-    least one frame (``camera``: ``width_px, height_px, ground_to_image, view_m``)."""
+    least one frame (``camera``: ``width_px, height_px, ground_to_image, view_m``). Only the
+    frames whose view hull can hold the plant along track are tested, all of a block of
+    plants at once; the homography is applied element by element (no BLAS, whose rounding
+    may depend on the array's shape)."""
     H = np.asarray(camera["ground_to_image"], float)
     w, h, view = camera["width_px"], camera["height_px"], camera["view_m"]
     order = np.argsort(frame_y_m, kind="stable")
     fy, fx = frame_y_m[order], frame_x_m[order]
+    box = plants[["x_min_m", "x_max_m", "y_min_m", "y_max_m"]].to_numpy(float)
+    first = np.searchsorted(fy, box[:, 3] - view["y_far_m"] - VIEW_TOLERANCE_M, side="left")
+    n = np.maximum(np.searchsorted(fy, box[:, 2] - view["y_near_m"] + VIEW_TOLERANCE_M, side="right") - first, 0)
     out = np.zeros(len(plants), bool)
-    for k, (x0, x1, y0, y1) in enumerate(plants[["x_min_m", "x_max_m", "y_min_m", "y_max_m"]].to_numpy(float)):
-        # frames whose view hull can hold [y0, y1] along track, then the exact corner test
-        lo = np.searchsorted(fy, y1 - view["y_far_m"] - VIEW_TOLERANCE_M, side="left")
-        hi = np.searchsorted(fy, y0 - view["y_near_m"] + VIEW_TOLERANCE_M, side="right")
-        if hi <= lo:
+    tol = PIXEL_TOLERANCE_PX
+    for b0 in range(0, len(plants), _PLANTS_PER_BLOCK):
+        k = np.arange(b0, min(b0 + _PLANTS_PER_BLOCK, len(plants)))
+        k = k[n[k] > 0]
+        if not k.size:
             continue
-        gx = np.array([x0, x1, x1, x0])[None, :] - fx[lo:hi, None]
-        gy = np.array([y0, y0, y1, y1])[None, :] - fy[lo:hi, None]
-        uvw = np.tensordot(H, np.stack([gx, gy, np.ones_like(gx)]), axes=1)
+        starts = np.cumsum(n[k]) - n[k]
+        plant = np.repeat(k, n[k])                                   # one row per (plant, frame)
+        frame = first[plant] + np.arange(plant.size) - np.repeat(starts, n[k])
+        gx = box[plant][:, [0, 1, 1, 0]] - fx[frame, None]           # the four corners, boom-relative
+        gy = box[plant][:, [2, 2, 3, 3]] - fy[frame, None]
+        z = H[2, 0] * gx + H[2, 1] * gy + H[2, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
-            u, v = uvw[0] / uvw[2], uvw[1] / uvw[2]
-        tol = PIXEL_TOLERANCE_PX
-        inside = (uvw[2] > 0) & (u >= -0.5 - tol) & (u <= w - 0.5 + tol) & (v >= -0.5 - tol) & (v <= h - 0.5 + tol)
-        out[k] = bool(inside.all(axis=1).any())
+            u = (H[0, 0] * gx + H[0, 1] * gy + H[0, 2]) / z
+            v = (H[1, 0] * gx + H[1, 1] * gy + H[1, 2]) / z
+        inside = (z > 0) & (u >= -0.5 - tol) & (u <= w - 0.5 + tol) & (v >= -0.5 - tol) & (v <= h - 0.5 + tol)
+        out[k] = np.logical_or.reduceat(inside.all(axis=1), starts)
     return out
 
 
