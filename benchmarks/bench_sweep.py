@@ -52,7 +52,7 @@ def main() -> int:
                 out = run_log(args.log, tmp / f"point{r}-{i}", cache_dir=cache, overrides=p)
                 warm[i].append(time.perf_counter() - t)
                 perf = out.metrics["performance"]
-                assert [s for s, c in perf["stages_from_cache"].items() if not c] == ["evaluate"], perf
+                assert [s for s, c in perf["stages_from_cache"].items() if not c] == ["evaluate", "summary"], perf
                 evaluate_s[i].append(perf["stage_seconds"]["evaluate"])
         c = statistics.median(cold)
         print(f"{Path(args.log).name}: cold replay {c:.2f} s (median of {args.repeat})")

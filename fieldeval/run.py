@@ -146,7 +146,7 @@ def run_log(log_path: str | Path, out_dir: str | Path, *, pipeline: str | None =
         "schema": METRICS_SCHEMA_ID,
         "log": {"file": log_path.name, "sha256": log_sha, "format": log_format},
         "pipeline": pipeline_meta,
-        **result.outputs["evaluate"]["metrics"],
+        **result.outputs["summary"]["metrics"],
         "performance": {
             "note": "wall-clock figures of this run; the only section that differs between runs",
             "frames": n_frames,

@@ -63,7 +63,7 @@ def test_changing_an_evaluation_parameter_reruns_only_evaluate(tmp_path, e1_runs
     shutil.copytree(d / "a" / ".fieldeval-cache", tmp_path / "cache")
     m = run_log(E1, tmp_path / "out", pipeline=str(pipe), cache_dir=tmp_path / "cache").metrics
     cached = m["performance"]["stages_from_cache"]
-    assert cached.pop("evaluate") is False
+    assert cached.pop("evaluate") is False and cached.pop("summary") is False   # summary: evaluate's figures in
     assert all(cached.values()), cached
 
 

@@ -95,8 +95,8 @@ GRAPH = [("camera",), ("read",), ("detect", "camera"), ("localize", "detect", "r
          ("schedule", "register", "localize"), ("actuate", "schedule", "read", "localize"),
          ("footprint", "actuate", "read", "localize"), ("control", "read"), ("volume", "schedule"),
          ("deposition", "footprint", "read", "localize"),
-         ("evaluate", "read", "detect", "localize", "register", "schedule", "actuate", "footprint", "control",
-          "volume", "deposition")]
+         ("evaluate", "read", "detect", "localize", "register", "schedule", "actuate", "footprint", "deposition"),
+         ("summary", "evaluate", "control", "volume")]
 
 
 def test_the_shipped_graph_is_the_one_tested_here():

@@ -73,7 +73,7 @@ def test_an_evaluate_only_change_reruns_only_evaluate(sweep):
     out, _ = sweep
     perf = json.loads((out / "points" / "001" / "metrics.json").read_text())["performance"]
     cached = perf["stages_from_cache"]
-    assert cached.pop("evaluate") is False
+    assert cached.pop("evaluate") is False and cached.pop("summary") is False   # summary: evaluate's figures in
     assert cached and all(cached.values()), cached
 
 

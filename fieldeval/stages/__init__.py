@@ -14,6 +14,7 @@ from .localize import localize
 from .read import read
 from .register import register
 from .schedule import schedule
+from .summary import summary
 from .volume import volume
 
-STAGES = [camera, read, detect, localize, register, schedule, actuate, footprint, control, volume, deposition, evaluate]
+STAGES = [camera, read, detect, localize, register, schedule, actuate, footprint, control, volume, deposition, evaluate, summary]

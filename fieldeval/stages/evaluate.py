@@ -209,10 +209,11 @@ OUTPUTS: dict[str, Output] = {
 }
 
 
-@stage(version=5, sections=("pipeline", "rig", "schedule", "actuate", "evaluate", "survey"), outputs=OUTPUTS)
+@stage(version=6, sections=("pipeline", "rig", "schedule", "actuate", "evaluate", "survey"), outputs=OUTPUTS)
 def evaluate(read: dict, detect: dict, localize: dict, register: dict, schedule: dict, actuate: dict,
-             footprint: dict, control: dict, volume: dict, deposition: dict, cfg: Pipeline) -> dict:
-    """``metrics`` (the deterministic part of metrics.json) and ``plant_deviations``."""
+             footprint: dict, deposition: dict, cfg: Pipeline) -> dict:
+    """``metrics`` (the deterministic part of metrics.json less what :mod:`.summary` adds from
+    the hydraulics) and ``plant_deviations``."""
     p = cfg.evaluate
     seed = int(cfg.info.seed)
     metrics: dict = {}
@@ -230,15 +231,7 @@ def evaluate(read: dict, detect: dict, localize: dict, register: dict, schedule:
         metrics["spray_deviation"] = _unavailable(reason)
         metrics["correct_spray"] = _unavailable(reason)
         metrics["coverage"] = _unavailable(reason)
-    metrics["chemical"] = chemical(actuate, read, cfg.actuate, cfg.rig.n_nozzles)
-    hydraulic = volume.get("replayed_volume")
-    if cfg.actuate.volume_model == "hydraulics" and hydraulic and metrics["chemical"].get("available", True):
-        orifice = metrics["chemical"]
-        metrics["chemical"] = {**stats.chemical_saving(hydraulic["target_l"], hydraulic["broadcast_l"]),
-                               "model": f"hydraulics ({hydraulic['controller']})", "orifice": orifice}
-    else:
-        metrics["chemical"]["model"] = "orifice at the recorded pressure"
-    metrics["control"] = {**control["metrics"], **({"replayed_volume": hydraulic} if hydraulic else {})}
+    metrics["chemical"] = chemical(actuate, read, cfg.actuate, cfg.rig.n_nozzles)   # orifice model (summary)
     metrics["deposition"] = deposition["metrics"]
     metrics["detection"] = detection_quality(detect, read, p.detection_iou)
     if "recorded_intervals" in read:
