@@ -435,3 +435,20 @@ def test_mcap_custom_type_known_only_from_its_schema(tmp_path):
     with open_log(path) as log, pytest.raises(FieldevalError) as exc:
         resolve(log, {"topic": "/boom/state", "field": "pressure_psi", "unit": "psi"}, "pressure")
     assert "field 'pressure_psi': acme_msgs/msg/BoomState has no field 'pressure_psi'" in _one_line(exc)
+
+
+def test_a_schema_that_leaves_out_a_standard_type_gets_it_from_the_store():
+    """MCAP's ros2msg schemas carry every type they use; one that only names a standard type
+    (std_msgs/Header here) still resolves it, from rosbags' store, and its own types win."""
+    from mcap.records import Schema
+
+    from fieldeval.logs.msgdefs import schema_field_definitions
+
+    text = b"std_msgs/Header header\nfloat64 x\n" + b"=" * 80 + b"\nMSG: std_msgs/ColorRGBA\nfloat32 r\n"
+    typestore.cache_clear()
+    defs = schema_field_definitions(Schema(id=1, name="pkg/msg/Foo", encoding="ros2msg", data=text), "test")
+    assert [name for name, _ in defs["pkg/msg/Foo"][1]] == ["header", "x"]
+    assert typestore.cache_info().currsize == 0                               # the store is built only when needed
+    assert "std_msgs/msg/Header" in defs and [n for n, _ in defs["std_msgs/msg/Header"][1]] == ["stamp", "frame_id"]
+    assert [n for n, _ in defs["std_msgs/msg/ColorRGBA"][1]] == ["r"]          # the schema's, not the store's r, g, b, a
+    assert "pkg/msg/Missing" not in defs

@@ -3,6 +3,8 @@ custom ones whose .msg text lives in schemas/ (docs/conventions.md)."""
 
 from __future__ import annotations
 
+from collections import ChainMap
+from collections.abc import Iterator, Mapping
 from functools import cache
 
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
@@ -29,26 +31,41 @@ def typestore(ros_version: int = 2):
     return store
 
 
-def schema_field_definitions(schema, where: str) -> dict:
+class _StandardTypes(Mapping):
+    """The standard ROS 2 field definitions of :func:`typestore`, built on the first lookup:
+    a schema that carries every type it uses (as MCAP's ros2msg schemas do) never pays the
+    0.1 s of building the store."""
+
+    def __getitem__(self, msgtype: str):
+        return typestore(2).fielddefs[msgtype]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(typestore(2).fielddefs)
+
+    def __len__(self) -> int:
+        return len(typestore(2).fielddefs)
+
+
+def schema_field_definitions(schema, where: str) -> Mapping[str, tuple]:
     """rosbags' field definitions of an MCAP schema (ros2msg or ros2idl text) and every type it
-    uses, over the standard ROS 2 ones; FieldevalError naming ``where`` when it does not parse."""
+    uses, over the standard ROS 2 ones (looked up only for a type the schema does not define);
+    FieldevalError naming ``where`` when it does not parse."""
     from rosbags.typesys import get_types_from_idl, get_types_from_msg
 
     from .reader import normalize_msgtype
 
-    fields = dict(typestore(2).fielddefs)
-    if schema is None or not schema.data:
-        return fields
-    try:
-        text = bytes(schema.data).decode("utf-8")
-        if schema.encoding == "ros2msg":
-            fields.update(get_types_from_msg(text, normalize_msgtype(schema.name)))
-        elif schema.encoding == "ros2idl":
-            fields.update(get_types_from_idl(text))
-    except Exception as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise FieldevalError(f"{where}: schema {schema.name} does not parse: {first}") from None
-    return fields
+    own: dict = {}
+    if schema is not None and schema.data:
+        try:
+            text = bytes(schema.data).decode("utf-8")
+            if schema.encoding == "ros2msg":
+                own = dict(get_types_from_msg(text, normalize_msgtype(schema.name)))
+            elif schema.encoding == "ros2idl":
+                own = dict(get_types_from_idl(text))
+        except Exception as exc:
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise FieldevalError(f"{where}: schema {schema.name} does not parse: {first}") from None
+    return ChainMap(own, _StandardTypes())
 
 
 @cache

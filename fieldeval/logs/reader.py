@@ -25,7 +25,7 @@ import os
 import stat
 import warnings
 from array import array
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
@@ -98,7 +98,7 @@ class Log:
         """Decode one payload of ``topic``; FieldevalError naming topic and log time."""
         raise NotImplementedError
 
-    def field_definitions(self, topic: str) -> dict[str, Any]:
+    def field_definitions(self, topic: str) -> Mapping[str, Any]:
         """rosbags' field definitions of ``topic``'s type and the types it uses, as the log defines
         them (MCAP schema, bag connection record) over the standard ROS types."""
         raise NotImplementedError
@@ -291,7 +291,7 @@ class McapLog(Log):
         except Exception as exc:
             raise self._decode_error(topic, log_time_ns, exc) from None
 
-    def field_definitions(self, topic: str) -> dict[str, Any]:
+    def field_definitions(self, topic: str) -> Mapping[str, Any]:
         from .msgdefs import schema_field_definitions
 
         schema = self._index.schemas.get(self._index.channels[self._topic_channels[topic][0]].schema_id)
