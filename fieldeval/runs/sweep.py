@@ -4,8 +4,8 @@
 gives one axis; the grid is their cartesian product, the first ``--set`` varying slowest.
 Point ``i`` is replayed into ``DIR/points/<iii>/`` by :func:`fieldeval.run.run_log` with its
 overrides; all points share one stage cache, ``DIR/.fieldeval-cache``, so a point re-runs
-only the stages whose pipeline sections its keys change (``[evaluate]`` keys: the evaluate
-stage alone). Outputs: ``DIR/sweep.csv`` and ``DIR/sweep.parquet`` (one row per point: its
+only the stages whose pipeline sections its keys change (``[evaluate]`` keys: evaluate and
+the summary after it). Outputs: ``DIR/sweep.csv`` and ``DIR/sweep.parquet`` (one row per point: its
 swept values, :data:`HEADLINE` metrics, run id, error), registry rows in
 ``DIR/runs.duckdb``, and ``DIR/plots/<metric>--<key>.png`` per headline metric and swept key.
 """
