@@ -17,10 +17,11 @@ def _progress(log_name: str):
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    if len(args.logs) == 1 and not args.scheduler:   # its frame workers' forkserver imports beside ours
-        from ..frames.workers import start_early
+    from ..frames.workers import one_opencv_thread, start_early
 
+    if len(args.logs) == 1 and not args.scheduler:   # its frame workers' forkserver imports beside ours
         start_early(args.jobs)
+    one_opencv_thread()    # a process uses one core; -j N uses N (OpenCV's pool burnt CPU for no wall time)
     from ..executors import output_dirs, run_logs
     from ..run import RunFailure, run_log
 

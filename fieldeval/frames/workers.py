@@ -44,9 +44,10 @@ def frame_workers(n: int) -> Iterator[None]:
 
 
 def one_opencv_thread() -> None:
-    """One OpenCV thread in this process, which is one of several worker processes (frames or
-    logs) sharing the cores: OpenCV's own pool of one thread per core would oversubscribe them
-    (on one 4x log with both cores free it gained no wall time and cost a quarter more CPU)."""
+    """One OpenCV thread in this process: each process of ``fieldeval run`` (the command, its
+    frame workers, its log workers) uses one core, and ``-j N`` uses N. OpenCV's own pool of
+    one thread per core would oversubscribe them, and even alone it gains almost no wall time
+    (the decode is serial) for a third more CPU (one 16x log: 14 core-seconds in 9.9 s)."""
     import cv2
 
     cv2.setNumThreads(1)
