@@ -37,9 +37,9 @@ def associate(gd: pd.DataFrame, match_distance_m: float, min_overlap: float = 0.
     input order, so the result is deterministic. A box with a coordinate that is not finite
     (a detection outside the odometry's span) starts a track of its own and is never joined.
 
-    Only the pairs whose boxes lie within reach of each other along track are scored: the
-    others score 0, so the work per frame grows with the detections in it, not with the
-    plants seen so far. The few pairs of a frame are scored in Python floats, the same
+    Only the pairs whose boxes lie within reach of each other (the match distance, along and
+    across track) are scored: the others score 0, so the work per frame grows with the
+    detections in it, not with the plants seen so far. The few pairs of a frame are scored in Python floats, the same
     IEEE-754 operations in the same order as numpy's (only the distance is numpy's hypot).
     """
     box = gd[["x_min_m", "x_max_m", "s_near_m", "s_far_m"]].to_numpy(float)
