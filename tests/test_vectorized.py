@@ -9,6 +9,7 @@ import math
 import numpy as np
 import pandas as pd
 
+from fieldeval.evaluation import coverage
 from fieldeval.evaluation.detection import box_iou, match_detections
 from fieldeval.evaluation.deviation import stain_edge_errors_m
 from fieldeval.hydraulics.indices import error_indices, lowpass_segments, settle_time
@@ -192,3 +193,46 @@ def test_event_volumes_equal_per_event_loop_to_the_bit():
             {"t_ns": np.sort(t0 + rng.integers(0, 10**10, 50)), "pressure_pa": rng.random(50) * 3e5 - 2e4})
         got, want = actuate.event_volume_l(events, pressure, p), _event_volume_loop(events, pressure, p)
         assert got.shape == want.shape and np.array_equal(got, want)
+
+
+#: The tilted camera of pipelines/nasir2023.toml (localize's ``camera`` output): its view is a
+#: trapezoid, so a plant can lie inside the view's hull along track and still not be seen.
+TILTED_CAMERA = {"ground_to_image": [[495.0, 98.73092970279566, 578.1058350017645],
+                                     [0.0, -396.7634054133012, 880.5119173605667],
+                                     [0.0, 0.3090169943749473, 1.809407934277823]],
+                 "width_px": 640, "height_px": 480,
+                 "view_m": {"x_min_m": -1.6136803913790307, "x_max_m": 1.6136803913790307,
+                            "y_near_m": 0.023673950549956357, "y_far_m": 2.222382372612617}}
+
+
+def _fully_seen_every_frame(plants: pd.DataFrame, fy: np.ndarray, fx: np.ndarray, camera: dict) -> list[bool]:
+    """The definition: some frame in which all four ground corners project inside the image
+    (1 px slack), every plant against every frame, in Python floats."""
+    (h00, h01, h02), (h10, h11, h12), (h20, h21, h22) = camera["ground_to_image"]
+    w, h, tol = camera["width_px"], camera["height_px"], coverage.PIXEL_TOLERANCE_PX
+    out = []
+    for x0, x1, y0, y1 in plants[["x_min_m", "x_max_m", "y_min_m", "y_max_m"]].itertuples(index=False):
+        seen = False
+        for by, bx in zip(fy.tolist(), fx.tolist()):
+            ok = True
+            for gx, gy in ((x0 - bx, y0 - by), (x1 - bx, y0 - by), (x1 - bx, y1 - by), (x0 - bx, y1 - by)):
+                z = h20 * gx + h21 * gy + h22
+                u, v = ((h00 * gx + h01 * gy + h02) / z, (h10 * gx + h11 * gy + h12) / z) if z > 0 else (0.0, 0.0)
+                ok = ok and z > 0 and -0.5 - tol <= u <= w - 0.5 + tol and -0.5 - tol <= v <= h - 0.5 + tol
+            seen = seen or ok
+        out.append(seen)
+    return out
+
+
+def test_fully_seen_equals_every_plant_against_every_frame():
+    rng = np.random.default_rng(7)
+    n_frames, n_plants = 120, 600      # several blocks of plants; frames a little out of order
+    fy = np.sort(rng.uniform(0, 12, n_frames)) + rng.normal(0, 0.02, n_frames)
+    fx = rng.normal(0, 0.8, n_frames)  # a boom that swings: which frame sees a plant matters
+    y0, x0 = rng.uniform(-3, 15, n_plants), rng.uniform(-2.2, 2.2, n_plants)
+    size = rng.choice([0.05, 0.3, 1.5, 3.0], n_plants)                  # the largest never fit the view
+    plants = pd.DataFrame({"x_min_m": x0, "x_max_m": x0 + size, "y_min_m": y0, "y_max_m": y0 + size})
+    got = coverage._fully_seen(plants, fy, fx, TILTED_CAMERA)
+    assert got.tolist() == _fully_seen_every_frame(plants, fy, fx, TILTED_CAMERA)
+    assert 0 < got.sum() < n_plants
+    assert not coverage._fully_seen(plants, fy[:0], fx[:0], TILTED_CAMERA).any()   # no frame: nothing seen

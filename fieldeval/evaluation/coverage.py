@@ -69,7 +69,7 @@ def plant_coverage(plants: pd.DataFrame, boom_t_ns: np.ndarray, boom_y_m: np.nda
 
 
 #: Plants whose frames are tested together in :func:`_fully_seen` (bounds its memory).
-_PLANTS_PER_BLOCK = 1024
+_PLANTS_PER_BLOCK = 256
 
 
 def _fully_seen(plants: pd.DataFrame, frame_y_m: np.ndarray, frame_x_m: np.ndarray, camera: dict) -> np.ndarray:

@@ -36,6 +36,10 @@ def test_distance_fallback(make_detections):
     gd = make_detections([(0, 0.0, 0.1, 0.00, 0.10), (1, 0.0, 0.1, 0.10001, 0.20)])
     assert associate(gd, match_distance_m=0.11).tolist() == [0, 0]
     assert associate(gd, match_distance_m=0.09).tolist() == [0, 1]
+    # the same across track: boxes 5 mm apart, centres 0.105 m apart
+    gd = make_detections([(0, 0.0, 0.1, 0.00, 0.10), (1, 0.105, 0.205, 0.00, 0.10)])
+    assert associate(gd, match_distance_m=0.11).tolist() == [0, 0]
+    assert associate(gd, match_distance_m=0.1).tolist() == [0, 1]
 
 
 def test_one_detection_per_track_best_overlap_wins(make_detections):
