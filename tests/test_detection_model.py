@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from fieldeval.detection.augment import AugmentConfig, augment
-from fieldeval.detection.checkpoint import half_rounded, load_checkpoint, save_checkpoint
+from fieldeval.detection.checkpoint import half_rounded, load_checkpoint, read_header, save_checkpoint
 from fieldeval.detection.data import Sample
 from fieldeval.detection.infer import GridCnnDetector
 from fieldeval.detection.loss import build_targets, ciou
@@ -147,6 +147,30 @@ def test_checkpoint_round_trip_and_refuses_pickled_code(tmp_path):
     (tmp_path / "junk.pt").write_bytes(b"junk")
     with pytest.raises(FieldevalError, match="junk.pt"):
         load_checkpoint(tmp_path / "junk.pt")
+
+
+def test_the_header_is_read_without_torch(tmp_path):
+    """read_header (the detect stage's domain watch in the main process of -j N) gives
+    load_checkpoint's header without importing torch, and refuses what it refuses."""
+    import subprocess
+    import sys
+
+    arch = default_arch(1, [[20, 20], [40, 40], [80, 80]], 64, **SMALL)
+    path = save_checkpoint(tmp_path / "m.pt", GridDetector(arch).state_dict(),
+                           {"arch": arch, "classes": ["plant"], "input_size_px": 64, "domain": "real"})
+    assert read_header(path) == load_checkpoint(path)[0]
+    code = ("import sys; from fieldeval.detection.checkpoint import read_header; "
+            f"h = read_header({str(path)!r}); print(h['domain'], 'torch' in sys.modules)")
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split() == \
+        ["real", "False"]
+    (tmp_path / "junk.pt").write_bytes(b"junk")
+    with pytest.raises(FieldevalError, match="junk.pt: not a fieldeval model file"):
+        read_header(tmp_path / "junk.pt")
+    buf = io.BytesIO()
+    torch.save({"header": '{"format": "other"}', "state_dict": {}}, buf)
+    (tmp_path / "other.pt").write_bytes(buf.getvalue())
+    with pytest.raises(FieldevalError, match="other.pt: header format 'other'"):
+        read_header(tmp_path / "other.pt")
 
 
 def _tiny_train(tmp_path, seed, name, epochs=2):

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import io
 import json
+import pickletools
+import zipfile
 from pathlib import Path
 
 from ..errors import FieldevalError
@@ -57,17 +59,42 @@ def load_checkpoint(path: str | Path) -> tuple[dict, dict]:
     if not isinstance(obj, dict) or "header" not in obj or "state_dict" not in obj:
         raise FieldevalError(f"model {p}: not a fieldeval model file (no header/state_dict); for ONNX or "
                              "TorchScript exports use a .onnx / .torchscript file")
+    header = _checked_header(p, obj["header"])
+    state = {_current_name(k): (v.float() if v.dtype.is_floating_point else v) for k, v in obj["state_dict"].items()}
+    return header, state
+
+
+def read_header(path: str | Path) -> dict:
+    """The header of a model file without importing torch (1.3 s): the JSON text is the first
+    value of the pickle inside the zip archive that ``torch.save`` writes, read by
+    ``pickletools.genops``, which parses opcodes and runs nothing. Any other layout goes
+    through :func:`load_checkpoint`; the header is checked as there."""
+    p = Path(path)
     try:
-        header = json.loads(obj["header"])
+        with zipfile.ZipFile(p) as z:
+            data = z.read(next(n for n in z.namelist() if n.endswith("/data.pkl")))
+        texts = (arg for op, arg, _ in pickletools.genops(data) if op.name.endswith("UNICODE"))
+        if next(texts) == "header":
+            return _checked_header(p, next(texts))
+    except (OSError, zipfile.BadZipFile, StopIteration, ValueError):
+        pass
+    return load_checkpoint(p)[0]
+
+
+def _checked_header(p: Path, text) -> dict:
+    """The model file's header from its JSON text; FieldevalError for a foreign format or a
+    version newer than this fieldeval reads."""
+    try:
+        header = json.loads(text)
     except (TypeError, json.JSONDecodeError) as exc:
         raise FieldevalError(f"model {p}: header is not JSON ({exc})") from None
-    if header.get("format") != FORMAT:
-        raise FieldevalError(f"model {p}: header format {header.get('format')!r}, expected {FORMAT!r}")
+    if not isinstance(header, dict) or header.get("format") != FORMAT:
+        got = header.get("format") if isinstance(header, dict) else type(header).__name__
+        raise FieldevalError(f"model {p}: header format {got!r}, expected {FORMAT!r}")
     if int(header.get("version", 0)) > VERSION:
         raise FieldevalError(f"model {p}: format version {header.get('version')} is newer than this fieldeval "
                              f"reads ({VERSION}); update fieldeval")
-    state = {_current_name(k): (v.float() if v.dtype.is_floating_point else v) for k, v in obj["state_dict"].items()}
-    return header, state
+    return header
 
 
 def _current_name(key: str) -> str:

@@ -181,9 +181,9 @@ class DomainWatch:
         for imported ONNX / TorchScript files (no recorded domain)."""
         from types import SimpleNamespace
 
-        from .checkpoint import load_checkpoint
+        from .checkpoint import read_header
 
-        domain = model_domain(load_checkpoint(path)[0]) if Path(path).suffix == ".pt" else None
+        domain = model_domain(read_header(path)) if Path(path).suffix == ".pt" else None
         return cls(SimpleNamespace(path=path, domain=domain), where)
 
     def see(self, image_bgr: np.ndarray, n_boxes: int) -> None:
