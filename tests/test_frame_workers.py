@@ -141,3 +141,44 @@ print("ok")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
                          cwd=hostile.ROOT)
     assert res.returncode == 0 and res.stdout.strip() == "ok", res.stderr[-2000:]
+
+
+def test_the_cnn_is_told_from_the_pipeline_or_the_logs_summary(tmp_path):
+    """The command's early guess (the forkserver then imports torch): the CNN sample log's
+    metadata names nasir2023.toml (the CNN), Zhou's names the classical detector, --pipeline
+    wins; a FIFO is never opened (it would block), and a cut log or no log is "no"."""
+    import os
+
+    from fieldeval.commands.run import _names_the_cnn
+
+    samples = hostile.ROOT / "sample_logs"
+    assert _names_the_cnn(None, samples / "nasir2023_tobacco.mcap")
+    assert not _names_the_cnn(None, samples / "zhou2021_E1.mcap")
+    assert not _names_the_cnn("zhou2021", samples / "nasir2023_tobacco.mcap")
+    assert _names_the_cnn("nasir2023", samples / "zhou2021_E1.mcap")
+    os.mkfifo(tmp_path / "fifo.mcap")
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes((samples / "nasir2023_tobacco.mcap").read_bytes()[:5000])
+    assert not any(_names_the_cnn(None, p) for p in (tmp_path / "fifo.mcap", cut, tmp_path / "none.mcap", samples))
+
+
+def test_for_the_cnn_the_workers_fork_with_torch_imported():
+    """``start_early(2, cnn=True)``: the forkserver imports torch once, so a worker has it
+    mapped before it has run anything (the lean server of the test above does not)."""
+    code = """
+import os
+from concurrent.futures import ProcessPoolExecutor
+from fieldeval.frames import workers as dw
+
+dw.start_early(2, cnn=True)
+dw.start_early(2)                      # the run's own call later: the running server is kept
+with ProcessPoolExecutor(max_workers=1, mp_context=dw._context()) as pool:
+    pid = pool.submit(os.getpid).result()
+    maps = open(f"/proc/{pid}/maps").read()
+print("torch" if "libtorch" in maps else "no torch")
+"""
+    if not Path("/proc/self/maps").exists():
+        pytest.skip("needs /proc (Linux) to see what a worker mapped")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         cwd=hostile.ROOT)
+    assert res.returncode == 0 and res.stdout.strip() == "torch", (res.stdout, res.stderr[-2000:])

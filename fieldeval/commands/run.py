@@ -20,7 +20,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from ..frames.workers import one_opencv_thread, start_early
 
     if len(args.logs) == 1 and not args.scheduler:   # its frame workers' forkserver imports beside ours
-        start_early(args.jobs)
+        start_early(args.jobs, cnn=args.jobs > 1 and _names_the_cnn(args.pipeline, Path(args.logs[0])))
     one_opencv_thread()    # a process uses one core; -j N uses N (OpenCV's pool burnt CPU for no wall time)
     from ..executors import output_dirs, run_logs
     from ..run import RunFailure, run_log
@@ -92,6 +92,31 @@ def _survey_overrides(args: argparse.Namespace, logs: list[Path]) -> dict[str, s
             raise FieldevalError(f"--truth: {given[kind]} and {path} are both {kind} surveys; give one of each kind")
         given[kind] = str(path)
     return {f"survey.{kind}": path for kind, path in given.items()}
+
+
+def _names_the_cnn(pipeline: str | None, log: Path) -> bool:
+    """Whether the run's pipeline names the CNN detector, read cheaply before the run's imports
+    (the pipeline's TOML; without ``--pipeline``, the one an MCAP log's summary names), so that
+    the frame workers' forkserver can import torch beside them. False wherever that cannot be
+    told: the run then finds out itself, and reports any problem in its own words."""
+    import tomllib
+
+    from ..resources import resolve_pipeline_path, shipped_pipeline
+
+    try:
+        if pipeline:
+            path = resolve_pipeline_path(pipeline)
+        elif log.is_file():        # a regular file (never a FIFO): its summary, as the open reads it first
+            from ..logs.mcap_index import index_from_summary
+
+            with open(log, "rb") as f:
+                index = index_from_summary(f, log.stat().st_size)
+            path = shipped_pipeline(dict(index.metadata)["fieldeval"]["pipeline"], str(log))
+        else:
+            return False
+        return tomllib.loads(path.read_text()).get("detect", {}).get("detector") == "cnn"
+    except Exception:              # a guess for speed alone: any doubt is "no"
+        return False
 
 
 def _check_pipeline_arg(pipeline: str | None) -> None:

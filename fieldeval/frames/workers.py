@@ -70,22 +70,28 @@ def _batches(frames: Iterable, size: int) -> Iterator[list]:
         yield batch
 
 
-def _context():
+#: What the forkserver imports before it forks a worker (see the module doc).
+PRELOAD = ["fieldeval.frames.detector"]
+
+
+def _context(preload: list[str] = PRELOAD):
     if "forkserver" in multiprocessing.get_all_start_methods():
         ctx = multiprocessing.get_context("forkserver")
-        ctx.set_forkserver_preload(["fieldeval.frames.detector"])
+        ctx.set_forkserver_preload(preload)     # read when the server starts, once per process
         return ctx
     return multiprocessing.get_context("spawn")
 
 
-def start_early(workers: int) -> None:
+def start_early(workers: int, *, cnn: bool = False) -> None:
     """Start the forkserver that ``workers`` (> 1) frame workers fork from, now: its import
-    then runs on another core while this process imports and checks the log. Returns at once;
-    a server already running is kept; with one worker it starts nothing."""
+    then runs on another core while this process imports and checks the log. ``cnn``: the
+    run's detector is the CNN, so the server imports torch too (1.3 s, once, instead of once
+    in every worker inside the detect phase). Returns at once; a server already running is
+    kept; with one worker it starts nothing."""
     if workers > 1 and "forkserver" in multiprocessing.get_all_start_methods():
         from multiprocessing import forkserver
 
-        _context()
+        _context(PRELOAD + ["torch"] if cnn else PRELOAD)
         forkserver.ensure_running()
 
 
