@@ -10,8 +10,9 @@ log order, so the outputs are those of one process, byte for byte. At most
 Every detector can run in workers; a CNN then runs in each on ``[detect].threads`` torch
 threads, and the workers send back ExG's verdict per frame for the stage's domain watch.
 Workers fork from a forkserver that has imported :mod:`fieldeval.frames.detector` (numpy, OpenCV
-and the detectors; not pandas, not the log readers: about 0.3 s); :func:`start_early` starts it
-when ``fieldeval run`` starts, so that its import overlaps the run's own.
+and the detectors; not pandas, not the log readers: about 0.3 s), and torch too when the run's
+detector is the CNN; :func:`start_early` starts it when ``fieldeval run`` starts, so that its
+import overlaps the run's own.
 The number of workers is a property of the run, not of the pipeline: it never enters a
 cache key.
 """
