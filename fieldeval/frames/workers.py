@@ -72,13 +72,13 @@ def _batches(frames: Iterable, size: int) -> Iterator[list]:
 
 
 #: What the forkserver imports before it forks a worker (see the module doc).
-PRELOAD = ["fieldeval.frames.detector"]
+PRELOAD = ("fieldeval.frames.detector",)
 
 
-def _context(preload: list[str] = PRELOAD):
+def _context(preload: tuple[str, ...] = PRELOAD):
     if "forkserver" in multiprocessing.get_all_start_methods():
         ctx = multiprocessing.get_context("forkserver")
-        ctx.set_forkserver_preload(preload)     # read when the server starts, once per process
+        ctx.set_forkserver_preload(list(preload))     # read when the server starts, once per process
         return ctx
     return multiprocessing.get_context("spawn")
 
@@ -92,7 +92,7 @@ def start_early(workers: int, *, cnn: bool = False) -> None:
     if workers > 1 and "forkserver" in multiprocessing.get_all_start_methods():
         from multiprocessing import forkserver
 
-        _context(PRELOAD + ["torch"] if cnn else PRELOAD)
+        _context(PRELOAD + ("torch",) if cnn else PRELOAD)
         forkserver.ensure_running()
 
 
