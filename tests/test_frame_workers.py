@@ -143,23 +143,28 @@ print("ok")
     assert res.returncode == 0 and res.stdout.strip() == "ok", res.stderr[-2000:]
 
 
-def test_the_cnn_is_told_from_the_pipeline_or_the_logs_summary(tmp_path):
-    """The command's early guess (the forkserver then imports torch): the CNN sample log's
-    metadata names nasir2023.toml (the CNN), Zhou's names the classical detector, --pipeline
-    wins; a FIFO is never opened (it would block), and a cut log or no log is "no"."""
+def test_the_detector_is_told_from_the_pipeline_or_the_logs_summary(tmp_path):
+    """The command's early guess (for the CNN the forkserver imports torch; for the log's own
+    boxes it is not started): the CNN sample log's metadata names nasir2023.toml (the CNN),
+    Zhou's the classical detector, --pipeline wins; a FIFO is never opened (it would block),
+    and a cut log, no log or a folder is "don't know"."""
     import os
 
-    from fieldeval.commands.run import _names_the_cnn
+    from fieldeval.commands.run import _detector_named
 
     samples = hostile.ROOT / "sample_logs"
-    assert _names_the_cnn(None, samples / "nasir2023_tobacco.mcap")
-    assert not _names_the_cnn(None, samples / "zhou2021_E1.mcap")
-    assert not _names_the_cnn("zhou2021", samples / "nasir2023_tobacco.mcap")
-    assert _names_the_cnn("nasir2023", samples / "zhou2021_E1.mcap")
+    assert _detector_named(None, samples / "nasir2023_tobacco.mcap") == "cnn"
+    assert _detector_named(None, samples / "zhou2021_E1.mcap") == "exg-otsu"
+    assert _detector_named("zhou2021", samples / "nasir2023_tobacco.mcap") == "exg-otsu"
+    assert _detector_named("nasir2023", samples / "zhou2021_E1.mcap") == "cnn"
+    recorded = tmp_path / "recorded.toml"
+    recorded.write_text('[detect]\ndetector = "recorded"\n')
+    assert _detector_named(str(recorded), samples / "zhou2021_E1.mcap") == "recorded"
     os.mkfifo(tmp_path / "fifo.mcap")
     cut = tmp_path / "cut.mcap"
     cut.write_bytes((samples / "nasir2023_tobacco.mcap").read_bytes()[:5000])
-    assert not any(_names_the_cnn(None, p) for p in (tmp_path / "fifo.mcap", cut, tmp_path / "none.mcap", samples))
+    for p in (tmp_path / "fifo.mcap", cut, tmp_path / "none.mcap", samples):
+        assert _detector_named(None, p) is None, p
 
 
 def test_for_the_cnn_the_workers_fork_with_torch_imported():

@@ -19,8 +19,10 @@ def _progress(log_name: str):
 def cmd_run(args: argparse.Namespace) -> int:
     from ..frames.workers import one_opencv_thread, start_early
 
-    if len(args.logs) == 1 and not args.scheduler:   # its frame workers' forkserver imports beside ours
-        start_early(args.jobs, cnn=args.jobs > 1 and _names_the_cnn(args.pipeline, Path(args.logs[0])))
+    if len(args.logs) == 1 and not args.scheduler and args.jobs > 1:   # the frame workers' forkserver
+        detector = _detector_named(args.pipeline, Path(args.logs[0]))     # imports beside this process
+        if detector != "recorded":                                         # (the log's boxes: no frames)
+            start_early(args.jobs, cnn=detector == "cnn")
     one_opencv_thread()    # a process uses one core; -j N uses N (OpenCV's pool burnt CPU for no wall time)
     from ..executors import output_dirs, run_logs
     from ..run import RunFailure, run_log
@@ -94,11 +96,12 @@ def _survey_overrides(args: argparse.Namespace, logs: list[Path]) -> dict[str, s
     return {f"survey.{kind}": path for kind, path in given.items()}
 
 
-def _names_the_cnn(pipeline: str | None, log: Path) -> bool:
-    """Whether the run's pipeline names the CNN detector, read cheaply before the run's imports
-    (the pipeline's TOML; without ``--pipeline``, the one an MCAP log's summary names), so that
-    the frame workers' forkserver can import torch beside them. False wherever that cannot be
-    told: the run then finds out itself, and reports any problem in its own words."""
+def _detector_named(pipeline: str | None, log: Path) -> str | None:
+    """The detector the run's pipeline names, read cheaply before the run's imports (the
+    pipeline's TOML; without ``--pipeline``, the one an MCAP log's summary names), so that the
+    frame workers' forkserver can import torch beside them for the CNN, and is not started for
+    ``recorded``. None wherever that cannot be told: the run then finds out itself, and reports
+    any problem in its own words."""
     import tomllib
 
     from ..resources import resolve_pipeline_path, shipped_pipeline
@@ -113,10 +116,11 @@ def _names_the_cnn(pipeline: str | None, log: Path) -> bool:
                 index = index_from_summary(f, log.stat().st_size)
             path = shipped_pipeline(dict(index.metadata)["fieldeval"]["pipeline"], str(log))
         else:
-            return False
-        return tomllib.loads(path.read_text()).get("detect", {}).get("detector") == "cnn"
-    except Exception:              # a guess for speed alone: any doubt is "no"
-        return False
+            return None
+        detector = tomllib.loads(path.read_text()).get("detect", {}).get("detector")
+        return detector if isinstance(detector, str) else None
+    except Exception:              # a guess for speed alone: any doubt is "don't know"
+        return None
 
 
 def _check_pipeline_arg(pipeline: str | None) -> None:
