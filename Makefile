@@ -8,10 +8,14 @@ BIN := $(VENV)/bin
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
 
-# torch first, pinned, so pip takes the local CPU build instead of a multi-GB CUDA one.
+# torch first, pinned, so pip takes the local CPU build instead of a multi-GB CUDA one. Then the
+# package's bytecode, as pip writes it for a regular install: an editable one gets none, and
+# where PYTHONDONTWRITEBYTECODE is set Python never writes it, so every run would compile the
+# package's modules again (0.15-0.25 s of each `fieldeval run`).
 setup: $(BIN)/python
 	$(BIN)/pip install -q --disable-pip-version-check torch==2.13.0
 	$(BIN)/pip install -q --disable-pip-version-check -c constraints.txt -e ".[test]"
+	$(BIN)/python -m compileall -q fieldeval
 
 # The main job: replay and evaluate every committed sample log into out/<log name>/, then
 # make the paper tables and figures into out/reports/ from those runs (--runs out: every

@@ -10,6 +10,7 @@ set -euo pipefail
 OLD=$(realpath "$1"); NEW=$(realpath "$2"); LOG=$(realpath "$3"); ROUNDS=${4:-4}
 PY=${PYTHON:-$NEW/.venv/bin/python}; PY="$(cd "$(dirname "$PY")" && pwd)/$(basename "$PY")"   # a venv's: not resolved
 export OMP_NUM_THREADS=1
+"$PY" -m compileall -q "$OLD/fieldeval" "$NEW/fieldeval" >/dev/null   # bytecode, as `make setup` writes it
 OUT=$(mktemp -d); trap 'rm -rf "$OUT"' EXIT
 run() {   # tree, jobs, pin (1: first core only) -> wall seconds
   local pin=(); [ "$3" = 1 ] && pin=(taskset -c 0)

@@ -228,6 +228,9 @@ def main() -> None:
     runs = {name: {"scenario": args.scenario, "size": [args.width, args.height], "fps": args.fps, "jobs": args.jobs,
                    "many": args.many, "cpus": len(all_cpus or ()), "repeat": args.repeat, "targets": TARGETS,
                    "tree": str(tree or REPO), "lengths": []} for name, tree in trees}
+    for _, tree in trees:                   # their bytecode, as `make setup` writes it
+        subprocess.run([sys.executable, "-m", "compileall", "-q", str((tree or REPO) / "fieldeval")], check=True,
+                       stdout=subprocess.DEVNULL)
     for f in lengths:
         log = make_log(args, f)
         for name, tree in trees:

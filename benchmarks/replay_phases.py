@@ -54,6 +54,9 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--rounds", type=int, default=4)
     args = ap.parse_args()
+    for tree in args.trees:                 # their bytecode, as `make setup` writes it
+        subprocess.run([sys.executable, "-m", "compileall", "-q", str(tree / "fieldeval")], check=True,
+                       stdout=subprocess.DEVNULL)
     print(f"{'tree':>12} {'start':>6} {'read':>6} {'control':>7} {'detect':>6} {'tail':>6} {'out':>6} {'total':>6}")
     with tempfile.TemporaryDirectory() as tmp:
         for _ in range(args.rounds):

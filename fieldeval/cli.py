@@ -12,7 +12,9 @@ warnings with their source line.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import difflib
+import gc
 import importlib
 import os
 import sys
@@ -111,6 +113,25 @@ def _unknown_option_error(p: argparse.ArgumentParser, extras: list[str]) -> None
 #: higher; with the system allocator that memory goes back (docs/performance.md).
 ARROW_MEMORY_POOL = "system"
 
+#: Allocations between two collections of the youngest generation while a command runs
+#: (CPython's default: 700). A replay makes millions of short-lived objects (the ground-truth
+#: JSON, table columns, boxes); with the default, a 16x log's replay ran the collector 379
+#: times, three of them over the whole heap: 0.17-0.26 s on one core. With 10,000: 26 passes,
+#: 0.05 s, the same peak RSS (issue 22; docs/performance.md).
+GC_YOUNG_ALLOCATIONS = 10_000
+
+
+@contextlib.contextmanager
+def fewer_gc_passes():
+    """The cyclic collector's first threshold at :data:`GC_YOUNG_ALLOCATIONS` in this block
+    (restored on leaving: main() is called by tests too)."""
+    old = gc.get_threshold()
+    gc.set_threshold(GC_YOUNG_ALLOCATIONS, *old[1:])
+    try:
+        yield
+    finally:
+        gc.set_threshold(*old)
+
 
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("ARROW_DEFAULT_MEMORY_POOL", ARROW_MEMORY_POOL)   # read when pyarrow is first imported
@@ -122,10 +143,11 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 1
     prog = command_parser(parser, args).prog
-    if args.debug:
-        return int(args.func(args) or 0)       # Python's own tracebacks and warnings
-    with one_line_warnings():                  # restored on leaving: main() is called by tests too
-        return _run(args, prog)
+    with fewer_gc_passes():
+        if args.debug:
+            return int(args.func(args) or 0)   # Python's own tracebacks and warnings
+        with one_line_warnings():              # restored on leaving: main() is called by tests too
+            return _run(args, prog)
 
 
 def _run(args: argparse.Namespace, prog: str) -> int:

@@ -28,6 +28,7 @@ from .config import load_pipeline
 from .errors import FieldevalError
 from .evaluation.survey_offset import disagreement
 from .frames import workers
+from .helper_process import helper_process
 from .io import atomic_write_bytes, file_sha256, to_jsonable, write_json
 from .logs.bindings import check_bindings
 from .logs.detections import detections_topic
@@ -111,7 +112,8 @@ def run_log(log_path: str | Path, out_dir: str | Path, *, pipeline: str | None =
     folders inside ``out_dir`` that the new results must not replace (a run registry there).
     ``frame_workers``: processes that decode and detect frames (:mod:`.frames.workers`),
     and threads on which stages whose inputs are ready run at the same time
-    (:func:`~fieldeval.pipeline.run_stages`); the results do not depend on it."""
+    (:func:`~fieldeval.pipeline.run_stages`), and above one a helper process for the long
+    pure-Python loops (:mod:`.helper_process`); the results do not depend on it."""
     log_path = Path(log_path)
     out_dir = Path(out_dir)
     cache = output_cache_folder(out_dir, cache_dir)  # OUT checked first: one line, before the replay
@@ -126,7 +128,7 @@ def run_log(log_path: str | Path, out_dir: str | Path, *, pipeline: str | None =
     with open_log(log_path, salvage=salvage) as log:
         pipe_path = pipeline_for_log(log, pipeline)
         cfg = load_pipeline(pipe_path, overrides)
-        with workers.frame_workers(frame_workers):
+        with workers.frame_workers(frame_workers), helper_process(frame_workers > 1):
             if cfg.detect.detector != "recorded":
                 workers.start_early(frame_workers)              # (fieldeval run starts it sooner)
             check_bindings(log, cfg.topics.to_dict(), cfg.rig.n_nozzles)   # before any stage, cached or not

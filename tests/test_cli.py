@@ -193,3 +193,25 @@ def test_outputs_honour_the_umask(tmp_path):
     assert proc.returncode == 0, proc.stderr
     for name in ("metrics.json", "manifest.json"):
         assert (tmp_path / "o" / name).stat().st_mode & 0o777 == 0o644
+
+
+def test_a_command_runs_with_fewer_gc_passes_and_leaves_the_threshold_as_it_was(monkeypatch):
+    """main() raises the collector's first threshold while a command runs (a replay makes
+    millions of short-lived objects) and restores it after, error or not: tests call main()."""
+    import gc
+
+    from fieldeval import cli
+
+    seen = []
+    before = gc.get_threshold()
+
+    def command(args):
+        seen.append(gc.get_threshold())
+        raise cli.FieldevalError("stop here")
+
+    parser = cli.build_parser()
+    monkeypatch.setattr(cli, "build_parser", lambda: parser)
+    parser.set_defaults(func=command)
+    assert cli.main([]) == 2
+    assert seen == [(cli.GC_YOUNG_ALLOCATIONS, *before[1:])]
+    assert gc.get_threshold() == before

@@ -187,3 +187,17 @@ print("torch" if "libtorch" in maps else "no torch")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
                          cwd=hostile.ROOT)
     assert res.returncode == 0 and res.stdout.strip() == "torch", (res.stdout, res.stderr[-2000:])
+
+
+def test_the_boom_loops_in_the_helper_process_give_the_outputs_of_one_process(faulty_log, tmp_path, monkeypatch):
+    """With -j 2 every boom re-simulation (control's two controllers, volume's two runs) of
+    this short log goes to the helper process (fieldeval.helper_process), as a long log's
+    do: the outputs are those of one process, byte for byte."""
+    from fieldeval.hydraulics import simulate
+
+    monkeypatch.setattr(simulate, "HELPER_MIN_STEPS", 1)
+    with pytest.warns(UserWarning):
+        run_log(faulty_log, tmp_path / "one")
+    with pytest.warns(UserWarning):
+        run_log(faulty_log, tmp_path / "two", frame_workers=2)
+    assert same_bytes(tmp_path / "one", tmp_path / "two")

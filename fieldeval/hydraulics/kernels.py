@@ -120,6 +120,19 @@ def boom_loop(table, beta, a_p, a_s, a_f, h, w_r, p_crack, g_rel, u_max, ripple_
     return k
 
 
+def boom_loop_python(table, consts: tuple, k_eff, noise, p: float, q: float, phase: float, closed: bool,
+                     pwm, nn, ff, gains: tuple, n_hold: int) -> tuple[list, list, list]:
+    """:func:`boom_loop` by Python over lists made from these arrays (CPython's fast path for
+    element access): the true and the measured pressure per step and the duty per control
+    period, as lists. A module-level function of a module that imports no more than math, so
+    that ``fieldeval run -j N`` can run it in its helper process (:mod:`fieldeval.helper_process`)."""
+    n = len(k_eff)
+    out = ([0.0] * n, [0.0] * n, [0.0] * n_hold)
+    boom_loop(table.tolist(), *consts, k_eff.tolist(), noise.tolist(), p, q, phase, closed,
+              pwm.tolist(), nn.tolist(), ff.tolist(), *gains, *out)
+    return out
+
+
 def filtfilt_segments(sos, zi, x, starts, ends, edges, buf, z, out):
     """Zero-phase filtering of each segment ``x[starts[k]:ends[k]]`` into ``out``: exactly
     ``scipy.signal.sosfiltfilt(sos, seg, padtype="even", padlen=edges[k])`` (forward and backward

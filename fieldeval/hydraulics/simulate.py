@@ -22,11 +22,17 @@ from typing import NamedTuple
 
 import numpy as np
 
+from .. import helper_process
 from ..errors import FieldevalError
 from ..units import LPM_PER_M3_S, NS
 from . import kernels
 from .boom import PUMP_TABLE_STEP_PWM, BoomParams, pump_free_flow_lpm, pump_table, pwm_for_flow
 from .control import CascadedController, ControllerConfig
+
+#: Steps of the shortest loop that ``fieldeval run -j N`` hands to its helper process
+#: (:mod:`fieldeval.helper_process`): 20 s of boom at 1 kHz, about 25 ms of Python; below that
+#: the round trip (about 5 ms with its arrays) gains too little.
+HELPER_MIN_STEPS = 20_000
 
 
 class _Loop(NamedTuple):
@@ -180,10 +186,11 @@ def _run(c: _Loop, k_eff: np.ndarray, noise: np.ndarray, p: float, q: float, pha
         jit(np.asarray(c.table, float), *consts, k_eff, noise, p, q, phase, closed, pwm, nn, ff, *gains,
             out_p, out_m, u_hold)
         return out_p, out_m, u_hold
-    lists = [[0.0] * n, [0.0] * n, [0.0] * n_hold]
-    table = np.asarray(c.table, float).tolist()         # Python floats: CPython's fast path
-    kernels.boom_loop(table, *consts, k_eff.tolist(), noise.tolist(), p, q, phase, closed,
-                      pwm.tolist(), nn.tolist(), ff.tolist(), *gains, *lists)
+    args = (np.asarray(c.table, float), consts, k_eff, noise, p, q, phase, closed, pwm, nn, ff, gains, n_hold)
+    if n >= HELPER_MIN_STEPS:   # in the helper process of -j N: it holds no GIL that the stages beside need
+        lists = helper_process.call(kernels.boom_loop_python, *args)
+    else:
+        lists = kernels.boom_loop_python(*args)
     return tuple(np.asarray(v, float) for v in lists)
 
 
