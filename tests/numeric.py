@@ -125,6 +125,17 @@ def assert_runs_agree(a: Path, b: Path, *, ignore: tuple[str, ...] = (), **tol) 
 _NUMBER = re.compile(r"-?\d+(?:\.(\d+))?(?:[eE][-+]?\d+)?")
 
 
+def same_bytes(a: Path, b: Path) -> bool:
+    """Every table file and metrics.json (less its wall-clock ``performance``) of two runs
+    byte for byte (json.dumps of the parsed document: the file's own key order and numbers)."""
+    def content(run_dir):
+        m = json.loads((run_dir / "metrics.json").read_text())
+        m.pop("performance")
+        tables = {p.name: p.read_bytes() for p in sorted((run_dir / "tables").glob("*.parquet"))}
+        return json.dumps(m), tables
+    return content(a) == content(b)
+
+
 def text_differences(a: str, b: str) -> list[str]:
     """Where two report texts (md, tex, csv, json) differ: the text between numbers exactly,
     each number within one unit of its last written decimal (a figure that sits on a

@@ -6,14 +6,13 @@ whose oneDNN kernels may differ in the last bits)."""
 
 from __future__ import annotations
 
-import json
 import subprocess
 import sys
 from pathlib import Path
 
 import hostile
 import pytest
-from numeric import assert_runs_agree
+from numeric import assert_runs_agree, same_bytes
 
 from fieldeval.frames import workers
 from fieldeval.run import run_log
@@ -62,17 +61,6 @@ def test_a_log_cut_in_the_middle_salvages_the_same_with_two_jobs(faulty_log, tmp
     assert 0 < len(frames) < len(whole.table("detect.frames"))
     assert same_bytes(tmp_path / "one", tmp_path / "two")
     assert two.table("detect.frames")["frame_index"].max() == frames["frame_index"].max()
-
-
-def same_bytes(a, b) -> bool:
-    """Every table file and metrics.json (less its wall-clock ``performance``) of two runs
-    byte for byte (json.dumps of the parsed document: the file's own key order and numbers)."""
-    def content(run_dir):
-        m = json.loads((run_dir / "metrics.json").read_text())
-        m.pop("performance")
-        tables = {p.name: p.read_bytes() for p in sorted((run_dir / "tables").glob("*.parquet"))}
-        return json.dumps(m), tables
-    return content(a) == content(b)
 
 
 def test_batches_keep_log_order_and_cover_every_frame():

@@ -31,6 +31,7 @@ import pandas as pd
 import pytest
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
+from numeric import same_bytes
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from fieldeval.detection.recorded import recorded_detect
@@ -354,3 +355,16 @@ def test_inspect_lists_and_the_draft_binds_the_detections(written, tmp_path):
     text = (tmp_path / "d.toml").read_text()
     assert f"# detections: the only {ARRAY} topic: the robot's own boxes" in text
     assert load_pipeline(tmp_path / "d.toml").topics.detections == "/camera/detections"
+
+
+def test_recorded_with_two_jobs_and_the_helper_process_gives_the_same_outputs(written, tmp_path, monkeypatch):
+    """``detector = "recorded"`` with -j 2: no frame workers, but the boom loops go to the
+    helper process (forced here for this short log), which starts the forkserver itself:
+    the outputs are those of one process, byte for byte."""
+    from fieldeval.hydraulics import simulate
+
+    monkeypatch.setattr(simulate, "HELPER_MIN_STEPS", 1)
+    with pytest.warns(UserWarning, match=r"2 frames skipped \(2 no_detections\)"):
+        run_log(written["log"], tmp_path / "two", pipeline=str(ZHOU), overrides={"detect.detector": "recorded"},
+                frame_workers=2)
+    assert same_bytes(written["dir"] / "run_recorded", tmp_path / "two")
