@@ -50,7 +50,7 @@ from .mcap_index import (
 )
 
 
-def _decompress(compression: str, payload: bytes, usize: int) -> bytes:
+def _decompress(compression: str, payload: bytes | memoryview, usize: int) -> bytes | memoryview:
     if compression == "":
         return payload
     if compression == "zstd":
@@ -66,9 +66,9 @@ def _decompress(compression: str, payload: bytes, usize: int) -> bytes:
 
 def unit_records(f: IO[bytes], unit: Unit, validate_crc: bool = True) -> memoryview:
     """The records inside a unit (decompressed, CRC-checked); raises UnitError."""
-    raw = read_exact(f, unit.offset, unit.length)
+    raw = memoryview(read_exact(f, unit.offset, unit.length))   # slices of it copy nothing (a chunk is MBs)
     if not unit.is_chunk:
-        return memoryview(raw)
+        return raw
     op, length = REC.unpack_from(raw, 0)
     if op != OP_CHUNK or length != unit.length - 9:
         raise UnitError("chunk index points at something that is not this chunk")
