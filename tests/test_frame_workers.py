@@ -189,3 +189,24 @@ def test_the_boom_loops_in_the_helper_process_give_the_outputs_of_one_process(fa
     with pytest.warns(UserWarning):
         run_log(faulty_log, tmp_path / "two", frame_workers=2)
     assert same_bytes(tmp_path / "one", tmp_path / "two")
+
+
+def test_boom_loops_in_the_helper_on_a_handmade_log_with_gaps(tmp_path, monkeypatch):
+    """A log the simulator did not write (tests/logfactory.py: 40 frames, the wheels and the
+    boom pressure missing for half a second each, the first and the last frame included): with
+    every boom loop sent to the helper process, -j 2 gives the bytes of one process."""
+    import warnings
+
+    from logfactory import write_tiny_log
+
+    from fieldeval.hydraulics import simulate
+
+    log = tmp_path / "tiny.mcap"
+    write_tiny_log(log, n_frames=40, drop={"wheels": (1.0, 1.5), "pressure": (2.0, 2.5)})
+    monkeypatch.setattr(simulate, "HELPER_MIN_STEPS", 1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        one = run_log(log, tmp_path / "one")
+        run_log(log, tmp_path / "two", frame_workers=2)
+    assert one.metrics["control"]["resimulated"]["available"]            # the loops did run
+    assert same_bytes(tmp_path / "one", tmp_path / "two")
